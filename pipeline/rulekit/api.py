@@ -6,7 +6,8 @@ A rule is one function in one file under ``rules/``::
 
 It must be vectorised over the K anchors (shapely 2 array predicates, numpy); it must not loop
 over anchors in Python. It may import only ``numpy``, ``shapely`` (and submodules), ``math`` and
-``pipeline.rulekit.api`` / ``pipeline.rulekit.geometry``. It must not mutate ``ctx``.
+``pipeline.rulekit.api`` / ``pipeline.rulekit.geometry`` / ``pipeline.rulekit.signals``. It must
+not mutate ``ctx``.
 
 Frames and units: metres, seconds, radians. The global frame is the nuScenes map frame (x east,
 y north). The agent frame has the agent at the origin, +y along its heading, +x to its right
@@ -83,6 +84,12 @@ class MapIndex:
 
     location: str
     layers: dict[str, MapLayer]
+    #: Per-map derived tables computed lazily by ``pipeline.rulekit.geometry`` (e.g. the stop-line
+    #: frames); a cache, not part of the map's identity.
+    derived: dict = field(default_factory=dict, compare=False, repr=False)
+
+    def __contains__(self, layer: str) -> bool:
+        return layer in self.layers
 
     def __getitem__(self, layer: str) -> MapLayer:
         return self.layers[layer]
@@ -152,6 +159,9 @@ class TargetAgent:
     acceleration: float
     yaw_rate: float
     box: shapely.Polygon
+    #: [H, 2] centres at the current and previous samples (H = 3, NaN where missing), like
+    #: ``Agents.history_xy``; None when unknown.
+    history_xy: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

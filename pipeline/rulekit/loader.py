@@ -1,0 +1,300 @@
+"""Rule files: the on-disk format, the hash-checked loader and the atomic writer.
+
+Format (shared with the LLM authoring tool, which writes the same on approval)::
+
+    rules/<rule_id>.py     module docstring (semantics, known limits) and
+                           ``def check(ctx: RuleContext) -> np.ndarray`` (bool [K])
+    rules/<rule_id>.toml   id = "<rule_id>"
+                           text = "<natural-language rule>"
+                           rule_set = "drivability" | "stop" | <other>
+                           sha256 = "<hex sha256 of the .py file bytes>"
+                           [provenance]
+                           source = "shipped" | "llm"
+                           author = "..."
+                           approved_by = "..."
+                           approved_at = "2025-01-01T00:00:00Z"   # ISO 8601, UTC
+                           model = "..."          # optional (llm)
+                           candidate_id = "..."   # optional (llm)
+
+Only rules whose ``.py`` bytes hash to the pinned ``sha256`` are loaded; anything else raises
+:class:`RuleIntegrityError` naming the file and the fix. The registry (timm style) is simply
+``{rule.id: rule}`` over :func:`load_rules` (see :func:`registry`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import os
+import re
+import sys
+import tempfile
+import tomllib
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+from pipeline.rulekit.api import RuleContext
+
+#: The repository's ``rules/`` directory (editable install / source checkout).
+DEFAULT_RULES_DIR: Path = Path(__file__).resolve().parents[2] / "rules"
+
+RULE_ID_PATTERN = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
+REQUIRED_KEYS: tuple[str, ...] = ("id", "text", "rule_set", "sha256")
+REQUIRED_PROVENANCE: tuple[str, ...] = ("source", "author", "approved_by", "approved_at")
+KNOWN_RULE_SETS: tuple[str, ...] = ("drivability", "stop")
+FIX_HINT = "re-approve it with `shift-rules review` or restore the file (e.g. `git checkout rules/`)"
+
+
+class RuleIntegrityError(RuntimeError):
+    """A rule file pair is missing, corrupt, or its content hash does not match its metadata."""
+
+
+class RuleOutputError(RuntimeError):
+    """A rule's ``check`` returned something other than a bool array of shape [K]."""
+
+
+@dataclass(frozen=True)
+class LoadedRule:
+    """One approved, hash-verified rule ready to run.
+
+    Attributes:
+        id: rule id (file stem). text: the natural-language rule. rule_set: e.g. ``"stop"``.
+        sha256: hex digest of the ``.py`` bytes (verified at load). path: the ``.py`` file.
+        check: the module's ``check(ctx) -> bool [K]``. provenance: the ``[provenance]`` table.
+        doc: the module docstring (semantics and known limits).
+    """
+
+    id: str
+    text: str
+    rule_set: str
+    sha256: str
+    path: Path
+    check: Callable[[RuleContext], np.ndarray] = field(repr=False, compare=False)
+    provenance: dict = field(default_factory=dict)
+    doc: str = ""
+
+
+def sha256_file(path: Path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _integrity(path: Path, problem: str) -> RuleIntegrityError:
+    return RuleIntegrityError(f"rule file {path}: {problem}; {FIX_HINT}.")
+
+
+def read_meta(toml_path: Path) -> dict:
+    """Parse and validate one ``<rule_id>.toml`` (raises RuleIntegrityError)."""
+    if not toml_path.is_file():
+        raise _integrity(toml_path, "metadata file is missing")
+    try:
+        meta = tomllib.loads(toml_path.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise _integrity(toml_path, f"metadata is not valid TOML ({exc})") from exc
+    missing = [k for k in REQUIRED_KEYS if not isinstance(meta.get(k), str) or not meta.get(k)]
+    prov = meta.get("provenance")
+    if not isinstance(prov, dict):
+        missing.append("[provenance]")
+    else:
+        missing += [f"provenance.{k}" for k in REQUIRED_PROVENANCE if not prov.get(k)]
+    if missing:
+        raise _integrity(toml_path, f"metadata lacks required keys {missing}")
+    return meta
+
+
+def _import_rule_module(py_path: Path, rule_id: str, source: bytes) -> ModuleType:
+    # Executed from the verified bytes (not re-read from disk), so what ran is what was hashed.
+    name = f"shift_rules.{rule_id}"
+    spec = importlib.util.spec_from_loader(name, loader=None, origin=str(py_path))
+    module = importlib.util.module_from_spec(spec)
+    module.__file__ = str(py_path)
+    code = compile(source, str(py_path), "exec")
+    exec(code, module.__dict__)  # noqa: S102 - only hash-pinned, human-approved rule files
+    return module
+
+
+def load_rule(py_path: Path) -> LoadedRule:
+    """Load one rule from ``<rule_id>.py`` and its sibling ``.toml``, verifying the hash."""
+    py_path = Path(py_path)
+    rule_id = py_path.stem
+    toml_path = py_path.with_suffix(".toml")
+    if not py_path.is_file():
+        raise _integrity(py_path, "rule code file is missing")
+    meta = read_meta(toml_path)
+    if meta["id"] != rule_id:
+        raise _integrity(toml_path, f"metadata id {meta['id']!r} does not match the file name {rule_id!r}")
+    source = py_path.read_bytes()
+    actual = hashlib.sha256(source).hexdigest()
+    if actual != meta["sha256"]:
+        raise _integrity(
+            py_path,
+            f"content hash mismatch: expected sha256 {meta['sha256']} (from {toml_path.name}), "
+            f"actual {actual}; the rule was changed after approval",
+        )
+    try:
+        module = _import_rule_module(py_path, rule_id, source)
+    except Exception as exc:  # the approved file itself fails to import: name it
+        raise RuleIntegrityError(f"rule file {py_path}: import failed ({type(exc).__name__}: {exc})") from exc
+    check = getattr(module, "check", None)
+    if not callable(check):
+        raise RuleIntegrityError(f"rule file {py_path}: defines no callable `check(ctx)`")
+    return LoadedRule(
+        id=rule_id,
+        text=meta["text"],
+        rule_set=meta["rule_set"],
+        sha256=actual,
+        path=py_path,
+        check=check,
+        provenance=dict(meta["provenance"]),
+        doc=(module.__doc__ or "").strip(),
+    )
+
+
+def available_rule_ids(rules_dir: Path) -> list[str]:
+    """Ids of all rule files (``*.py`` not starting with ``_``) in ``rules_dir``, sorted."""
+    return sorted(p.stem for p in Path(rules_dir).glob("*.py") if not p.name.startswith("_"))
+
+
+def load_rules(rules_dir: Path = DEFAULT_RULES_DIR, select: Sequence[str] | None = None) -> list[LoadedRule]:
+    """Load (and hash-verify) the rules of ``rules_dir``, all or the ``select``ed ids, in order.
+
+    Raises:
+        FileNotFoundError: ``rules_dir`` does not exist.
+        RuleIntegrityError: a selected rule is unknown, lacks or has corrupt metadata, has an id
+            mismatch, or its code hash differs from the pinned one. An orphan ``.toml`` with no
+            ``.py`` is refused too (a rule whose code went missing must not vanish silently).
+    """
+    rules_dir = Path(rules_dir)
+    if not rules_dir.is_dir():
+        raise FileNotFoundError(f"rules directory {rules_dir} does not exist; pass --rules DIR")
+    ids = available_rule_ids(rules_dir)
+    if select is None:
+        orphans = sorted(p.stem for p in rules_dir.glob("*.toml") if p.stem not in ids)
+        if orphans:
+            raise _integrity(rules_dir / f"{orphans[0]}.py", "rule code file is missing (metadata exists)")
+        wanted = ids
+    else:
+        wanted = list(dict.fromkeys(select))
+        unknown = [r for r in wanted if r not in ids]
+        if unknown:
+            raise RuleIntegrityError(
+                f"unknown rule id(s) {unknown} in {rules_dir}; available: {ids}"
+            )
+    return [load_rule(rules_dir / f"{rule_id}.py") for rule_id in wanted]
+
+
+def registry(rules: Sequence[LoadedRule]) -> dict[str, LoadedRule]:
+    """The rule registry: ``{rule.id: rule}`` in load order."""
+    return {r.id: r for r in rules}
+
+
+def rule_sets(rules: Sequence[LoadedRule]) -> dict[str, list[str]]:
+    """``{rule_set: [rule ids]}``, plus ``"unified"`` = all rules (the conjunction of every set)."""
+    out: dict[str, list[str]] = {}
+    for r in rules:
+        out.setdefault(r.rule_set, []).append(r.id)
+    out["unified"] = [r.id for r in rules]
+    return out
+
+
+def run_rule(rule: LoadedRule, ctx: RuleContext) -> np.ndarray:
+    """Run ``rule.check(ctx)`` and validate the result: a bool array of shape [K].
+
+    Integer 0/1 arrays are not accepted (they usually mean a bug such as returning counts).
+    Raises RuleOutputError naming the rule on any other return value.
+    """
+    out = rule.check(ctx)
+    k = ctx.num_anchors
+    if not isinstance(out, np.ndarray):
+        raise RuleOutputError(f"rule {rule.id!r} returned {type(out).__name__}, expected a numpy bool array of shape ({k},)")
+    if out.dtype != np.bool_:
+        raise RuleOutputError(f"rule {rule.id!r} returned dtype {out.dtype}, expected bool of shape ({k},)")
+    if out.shape != (k,):
+        raise RuleOutputError(f"rule {rule.id!r} returned shape {out.shape}, expected ({k},)")
+    return out
+
+
+# ------------------------------------------------------------------------------------ writing
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        # A JSON string literal is a valid TOML basic string (same escapes).
+        return json.dumps(v, ensure_ascii=False)
+    if isinstance(v, list | tuple):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def dumps_toml(meta: Mapping) -> str:
+    """Tiny TOML writer: top-level scalars/lists first, then one level of tables."""
+    lines, tables = [], []
+    for key, value in meta.items():
+        if value is None:
+            continue
+        if isinstance(value, Mapping):
+            tables.append((key, value))
+        else:
+            lines.append(f"{key} = {_toml_value(value)}")
+    for name, table in tables:
+        lines.append("")
+        lines.append(f"[{name}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in table.items() if v is not None]
+    return "\n".join(lines) + "\n"
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_rule(rules_dir: Path, rule_id: str, code: str | bytes, meta: Mapping) -> Path:
+    """Write ``<rule_id>.py`` and ``<rule_id>.toml`` atomically, pinning the code's sha256.
+
+    ``meta`` holds ``text``, ``rule_set`` and ``provenance`` (``source``, ``author``,
+    ``approved_by``, optional ``approved_at`` (defaults to now, UTC), ``model``,
+    ``candidate_id``); ``id`` and ``sha256`` are filled in here. The ``.toml`` is written
+    last: a crash in between leaves a hash mismatch that the loader refuses, never a rule that
+    runs unapproved code. Returns the ``.py`` path.
+    """
+    from datetime import UTC, datetime
+
+    if not RULE_ID_PATTERN.match(rule_id):
+        raise ValueError(f"invalid rule id {rule_id!r}: use lowercase letters, digits and _ (start with a letter)")
+    rules_dir = Path(rules_dir)
+    rules_dir.mkdir(parents=True, exist_ok=True)
+    data = code.encode("utf-8") if isinstance(code, str) else bytes(code)
+    prov = dict(meta.get("provenance", {}))
+    prov.setdefault("approved_at", datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"))
+    missing = [k for k in REQUIRED_PROVENANCE if not prov.get(k)]
+    if missing or not meta.get("text") or not meta.get("rule_set"):
+        raise ValueError(f"rule metadata lacks {missing or ['text/rule_set']}")
+    full = {
+        "id": rule_id,
+        "text": str(meta["text"]),
+        "rule_set": str(meta["rule_set"]),
+        "sha256": hashlib.sha256(data).hexdigest(),
+        "provenance": {k: prov[k] for k in (*REQUIRED_PROVENANCE, "model", "candidate_id") if k in prov}
+        | {k: v for k, v in prov.items() if k not in (*REQUIRED_PROVENANCE, "model", "candidate_id")},
+    }
+    py_path = rules_dir / f"{rule_id}.py"
+    _atomic_write_bytes(py_path, data)
+    _atomic_write_bytes(rules_dir / f"{rule_id}.toml", dumps_toml(full).encode("utf-8"))
+    sys.modules.pop(f"shift_rules.{rule_id}", None)
+    return py_path
