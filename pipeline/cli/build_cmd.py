@@ -1,7 +1,109 @@
 """`shift-label build` and `shift-label stats` (owned by the labelling pipeline)."""
 
+from __future__ import annotations
+
+from pathlib import Path
+
 import typer
+from rich.console import Console
+from rich.table import Table
+
+from pipeline.labelling.manifest import BuildError
+
+_err = Console(stderr=True)
+
+
+def _fail(msg: str) -> None:
+    _err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    raise typer.Exit(code=1)
+
+
+def build(
+    dataroot: Path = typer.Option(..., "--dataroot", help="nuScenes root (holding <version>/ and maps/), e.g. the embedded world from `shift-label world`."),
+    version: str = typer.Option("v1.0-mini", "--version", help="Devkit version: v1.0-mini (splits mini_train, mini_val) or v1.0-trainval (train, train_val, val)."),
+    out: Path = typer.Option(Path("data/artifacts"), "--out", help="Output root; the dataset lands in OUT/ds-<hash>/ and the reusable cache in OUT/cache/."),
+    rules: str = typer.Option(None, "--rules", help="Comma-separated rule ids (default: every approved rule in --rules-dir)."),
+    rules_dir: Path = typer.Option(Path("rules"), "--rules-dir", help="Directory of approved, hash-pinned rules."),
+    raster: str = typer.Option("cpu", "--raster", help="Raster preset: paper (480 px, 0.1 m/px), cpu (96 px, 0.5 m/px) or test (32 px, 1.5 m/px); all cover 39 m ahead, 9 behind, 24 each side."),
+    anchors_k: int = typer.Option(415, "--anchors-k", help="Number of anchors K of the CoverNet set cover (epsilon is bisected to give exactly K)."),
+    anchors_pkl: Path = typer.Option(None, "--anchors-pkl", help="Use an official CoverNet set (e.g. epsilon_4.pkl) instead of the set cover."),
+    workers: int = typer.Option(None, "--workers", help="Dask LocalCluster workers (default: one per core); 0 runs in-process, serially."),
+    scheduler: str = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler, e.g. tcp://host:8786 (paths must be shared)."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the mini val-scene draw and the set-cover subsample."),
+    chunk_size: int = typer.Option(64, "--chunk-size", help="Samples per Dask task (and per raster shard / labels part)."),
+    limit: int = typer.Option(None, "--limit", help="Only N prediction tokens of each split, evenly strided over its scenes (quick builds)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
+) -> None:
+    """Label every anchor of every prediction sample with the approved rules and write the training artifacts.
+
+    Writes OUT/ds-<hash>/ (anchors, samples.parquet, labels/ partitioned by split and rule,
+    raster shards, failures.parquet, manifest.json last) as defined in ARTIFACTS.md. Re-running
+    resumes: finished chunks are reused from OUT/cache/, and a changed rule re-labels only that
+    rule. Prints the dataset directory at the end.
+    """
+    from pipeline.labelling.job import BuildConfig
+    from pipeline.labelling.job import build as run_build
+
+    cfg = BuildConfig(
+        dataroot=str(dataroot),
+        version=version,
+        out=str(out),
+        rules_dir=str(rules_dir),
+        rules=tuple(r.strip() for r in rules.split(",") if r.strip()) if rules else None,
+        raster=raster,
+        anchors_k=anchors_k,
+        anchors_pkl=str(anchors_pkl) if anchors_pkl else None,
+        workers=workers,
+        scheduler=scheduler,
+        seed=seed,
+        chunk_size=chunk_size,
+        limit=limit,
+        quiet=quiet,
+    )
+    try:
+        result = run_build(cfg)
+    except BuildError as exc:
+        _fail(str(exc))
+    m = result.manifest
+    c = m["counts"]
+    eps = m["anchors"]["epsilon"]
+    _err.print(
+        f"samples {c['samples']}, failures {c['failures']}, K={m['anchors']['K']} "
+        f"(epsilon {'n/a' if eps is None else f'{eps:.3f} m'}, {m['anchors']['source']}), "
+        f"rules {[r['id'] for r in m['rules']]}",
+        highlight=False,
+    )
+    typer.echo(str(result.dataset_dir))
+
+
+def stats(
+    artifacts: Path = typer.Option(..., "--artifacts", help="A dataset directory written by `shift-label build` (OUT/ds-<hash>)."),
+) -> None:
+    """Rule statistics with DuckDB: compliance per rule x split x city, activity, and informativeness
+    (how often the ground-truth anchor violates each rule)."""
+    from pipeline.labelling.stats import compute_stats
+
+    try:
+        tables = compute_stats(artifacts)
+    except BuildError as exc:
+        _fail(str(exc))
+    titles = {
+        "compliance": "Compliant-anchor rate per rule x split x city",
+        "activity": "Share of samples where the rule is active (rules out >= 1 anchor)",
+        "informativeness": "Share of samples whose ground-truth anchor violates the rule",
+        "failures": "Failures",
+    }
+    out = Console()
+    for name, (cols, rows) in tables.items():
+        table = Table(title=titles[name])
+        for col in cols:
+            table.add_column(col, justify="right" if col not in ("rule", "split", "city", "stage", "error_type") else "left")
+        for row in rows:
+            table.add_row(*[str(v) for v in row])
+        out.print(table)
 
 
 def register(app: typer.Typer) -> None:
     """Attach the `build` and `stats` commands to the shift-label app."""
+    app.command("build")(build)
+    app.command("stats")(stats)

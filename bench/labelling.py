@@ -1,0 +1,259 @@
+"""Labelling benchmarks: vectorised rules vs the reference's per-anchor shapely loop, 1 vs 2 Dask
+workers, raster throughput, and the projection to nuScenes scale.
+
+    .venv/bin/python bench/labelling.py --dataroot data/worlds/mini [--samples 120] [--reps 3]
+
+Writes bench/results/labelling.md. All ratios are against baselines measured in the same run.
+The 2-vCPU machine is noisy (ecosystem.md §6): the worker scaling is the median of repeated runs,
+with min..max beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import shutil
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import shapely
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def reference_loop_labels(ctx) -> np.ndarray:
+    """The paper's reference labeller, per anchor, as its code does it (shift_paper_and_reference §5):
+    R1: every one of the 12 points strictly ``within`` some drivable polygon (polygons sorted by
+    distance to the first point of anchor 0); R2: the polyline through the 12 points intersects no
+    stop-line polygon. Returns R1 & R2, bool [K]."""
+    drivable = list(ctx.map["drivable_area"].geoms)
+    stops = list(ctx.map["stop_line"].geoms)
+    pts = ctx.anchors_global
+    first = shapely.Point(pts[0, 0])
+    drivable.sort(key=lambda p: p.distance(first))
+    out = np.zeros(len(pts), dtype=bool)
+    for k in range(len(pts)):
+        ok = True
+        for t in range(pts.shape[1]):
+            p = shapely.Point(pts[k, t])
+            if not any(p.within(poly) for poly in drivable):
+                ok = False
+                break
+        if ok:
+            line = shapely.LineString(pts[k])
+            ok = not any(line.intersects(s) for s in stops)
+        out[k] = ok
+    return out
+
+
+def vectorised_reference_labels(ctx) -> np.ndarray:
+    """The same R1 & R2 semantics with shapely 2 array predicates and the context's STRtrees."""
+    pts = ctx.anchors_global
+    k, t = pts.shape[:2]
+    xy = pts.reshape(-1, 2)
+    inside = np.zeros(k * t, dtype=bool)
+    # Candidate polygons by STRtree on the anchors' bounding box, then prepared contains_xy
+    # (point.within(poly) == poly.contains(point)); preparing is what makes big polygons cheap.
+    da = ctx.map["drivable_area"]
+    bbox = shapely.box(*xy.min(axis=0), *xy.max(axis=0))
+    for i in da.tree.query(bbox):
+        poly = da.geoms[i]
+        shapely.prepare(poly)
+        inside |= shapely.contains_xy(poly, xy[:, 0], xy[:, 1])
+    r1 = inside.reshape(k, t).all(axis=1)
+    lines = shapely.linestrings(pts)
+    hit = np.zeros(k, dtype=bool)
+    sp = ctx.map["stop_line"].tree.query(lines, predicate="intersects")
+    hit[sp[0]] = True
+    return r1 & ~hit
+
+
+def _timeit(fn, reps: int = 1) -> float:
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+def bench_rules(dataroot: str, n_samples: int, k: int) -> dict:
+    from pipeline.labelling.anchors import cover_exactly_k
+    from pipeline.labelling.job import load_devkit
+    from pipeline.labelling.samples import collect_samples
+    from pipeline.rulekit.context import ContextBuilder
+    from pipeline.rulekit.execute import label_sample
+    from pipeline.rulekit.loader import DEFAULT_RULES_DIR, load_rules
+
+    nusc, helper = load_devkit(dataroot, "v1.0-mini")
+    tab, _ = collect_samples(nusc, helper, dataroot, "v1.0-mini", seed=0)
+    train = tab.future[tab.role_array() == "train"]
+    anchors = cover_exactly_k(train, min(k, len(np.unique(train.reshape(len(train), -1), axis=0)))).anchors.astype(np.float64)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(tab), size=min(n_samples, len(tab)), replace=False)
+    builder = ContextBuilder(nusc, helper, map_indexes=None)
+    rules = load_rules(DEFAULT_RULES_DIR)
+    t_ctx = t_rules = t_loop = t_vec = 0.0
+    per_rule = {r.id: 0.0 for r in rules}
+    agree = 0
+    for i in pick:
+        inst, samp = tab.instance_token[i], tab.sample_token[i]
+        t0 = time.perf_counter()
+        ctx = builder.build(inst, samp, anchors)
+        t1 = time.perf_counter()
+        for r in rules:
+            s = time.perf_counter()
+            label_sample([r], ctx)
+            per_rule[r.id] += time.perf_counter() - s
+        t2 = time.perf_counter()
+        loop = reference_loop_labels(ctx)
+        t3 = time.perf_counter()
+        vec = vectorised_reference_labels(ctx)
+        t4 = time.perf_counter()
+        agree += int(np.array_equal(loop, vec))
+        t_ctx += t1 - t0
+        t_rules += t2 - t1
+        t_loop += t3 - t2
+        t_vec += t4 - t3
+    n = len(pick)
+    return {
+        "n": n, "K": anchors.shape[0], "ctx_ms": 1e3 * t_ctx / n, "rules_ms": 1e3 * t_rules / n,
+        "loop_ms": 1e3 * t_loop / n, "vec_ms": 1e3 * t_vec / n, "agree": agree,
+        "per_rule_ms": {r: 1e3 * v / n for r, v in per_rule.items()},
+        "anchors": anchors,
+    }
+
+
+def bench_rasters(dataroot: str, n_samples: int) -> dict:
+    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+
+    from pipeline.labelling.job import load_devkit
+    from pipeline.labelling.raster import DevkitRasterizer, get_preset
+
+    _, helper = load_devkit(dataroot, "v1.0-mini")
+    toks = get_prediction_challenge_split("mini_train", dataroot=dataroot)[:n_samples]
+    out = {}
+    for preset in ("test", "cpu", "paper"):
+        for cached in (False, True):
+            r = DevkitRasterizer(helper, get_preset(preset), cached=cached)
+            r.render(*toks[0].split("_"))  # warm
+            t0 = time.perf_counter()
+            imgs = [r.render(*tok.split("_")) for tok in toks]
+            out[(preset, cached)] = 1e3 * (time.perf_counter() - t0) / len(toks)
+            if cached:
+                plain = DevkitRasterizer(helper, get_preset(preset), cached=False)
+                out[(preset, "equal")] = all(np.array_equal(a, plain.render(*t.split("_"))) for a, t in zip(imgs[:5], toks[:5], strict=True))
+    return out
+
+
+def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray) -> dict:
+    """Full builds (cpu rasters + all rules) with the K anchors of the whole world given as a pkl,
+    so a limited build still labels K = 415 anchors."""
+    import pickle
+
+    from pipeline.labelling.job import BuildConfig, build
+
+    res: dict[int, list[float]] = {1: [], 2: []}
+    tmp = Path(tempfile.mkdtemp(prefix="bench-labelling-"))
+    pkl = tmp / "anchors.pkl"
+    pkl.write_bytes(pickle.dumps([a.astype(np.float64) for a in anchors]))
+    try:
+        for rep in range(reps):
+            for w in (1, 2):
+                out = tmp / f"w{w}-{rep}"
+                cfg = BuildConfig(dataroot=dataroot, version="v1.0-mini", out=str(out), rules_dir=str(ROOT / "rules"),
+                                  raster="cpu", anchors_pkl=str(pkl), workers=w, limit=limit, chunk_size=32, quiet=True)
+                r = build(cfg)
+                res[w].append(r.timings["labels"] + r.timings["rasters"])
+                shutil.rmtree(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return res
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--dataroot", default=str(ROOT / "data" / "worlds" / "mini"))
+    ap.add_argument("--samples", type=int, default=60, help="samples for the per-sample timings")
+    ap.add_argument("--limit", type=int, default=60, help="tokens per split for the worker-scaling builds")
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--k", type=int, default=415)
+    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "labelling.md"))
+    args = ap.parse_args()
+
+    rules = bench_rules(args.dataroot, args.samples, args.k)
+    rasters = bench_rasters(args.dataroot, min(args.samples, 15))
+    workers = bench_workers(args.dataroot, args.limit, args.reps, rules["anchors"])
+
+    med1, med2 = statistics.median(workers[1]), statistics.median(workers[2])
+    speedups = [a / b for a, b in zip(workers[1], workers[2], strict=True)]
+    full_ms = rules["ctx_ms"] + rules["rules_ms"]
+    scale = 415 / rules["K"]
+    # Projection: 32k samples x 4 rules x 415 anchors on 2 workers at the measured 2-worker scaling.
+    n_proj = 32_000
+    lab_s = n_proj * full_ms * scale / 1e3
+    ras_s = n_proj * rasters[("cpu", True)] / 1e3
+    par = statistics.median(speedups)
+    lines = [
+        "# Labelling benchmarks (`bench/labelling.py`)",
+        "",
+        f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} vCPUs; world `{Path(args.dataroot).name}`; "
+        f"K = {rules['K']}; {rules['n']} random samples for the per-sample timings; load average at the end "
+        f"{os.getloadavg()[0]:.1f} (other jobs on the same 2 vCPUs distort every timing, most of all the worker scaling).",
+        "",
+        "## Rules: vectorised vs the reference's per-anchor shapely loop",
+        "",
+        "| labeller | ms / sample | speed-up vs loop |",
+        "| --- | --- | --- |",
+        f"| reference loop (R1 points `within` + R2 stop-line `intersects`, per anchor, per point) | {rules['loop_ms']:.1f} | 1.0x |",
+        f"| same R1 & R2, shapely 2 arrays + STRtree (outputs equal on {rules['agree']}/{rules['n']} samples) | {rules['vec_ms']:.2f} | {rules['loop_ms'] / rules['vec_ms']:.0f}x |",
+        f"| our 4 rules (context build {rules['ctx_ms']:.1f} ms + rules {rules['rules_ms']:.1f} ms) | {full_ms:.1f} | {rules['loop_ms'] / full_ms:.1f}x |",
+        f"| our 4 rules, rules only (context shared with the raster-free stages) | {rules['rules_ms']:.1f} | {rules['loop_ms'] / rules['rules_ms']:.1f}x |",
+        "",
+        "Per rule (ms / sample): " + ", ".join(f"{r} {v:.2f}" for r, v in rules["per_rule_ms"].items()),
+        "",
+        "Note: our four rules do more work than the reference's two (vehicle footprints instead of",
+        "points, signal inference, agents, crossings), so the like-for-like ratio is the second row.",
+        "",
+        "## Rasters: devkit `InputRepresentation` vs the same with memoised map queries (what the build uses)",
+        "",
+        "| preset | plain devkit ms / sample | cached queries ms / sample | speed-up | pixel-identical (5 samples) |",
+        "| --- | --- | --- | --- | --- |",
+        *[
+            f"| {p} | {rasters[(p, False)]:.1f} | {rasters[(p, True)]:.1f} | {rasters[(p, False)] / rasters[(p, True)]:.2f}x | {rasters[(p, 'equal')]} |"
+            for p in ("test", "cpu", "paper")
+        ],
+        "",
+        "The remaining cost is the devkit's per-record scans (`get_records_in_patch`, `_get_layer_polygon`),",
+        "lane drawing and the agent boxes; an STRtree-backed query layer is the next step.",
+        "",
+        f"## Dask: 1 vs 2 workers (chunk stage wall time, cpu rasters + 4 rules, {args.limit} tokens/split, {args.reps} reps)",
+        "",
+        "| workers | median s | min..max s |",
+        "| --- | --- | --- |",
+        f"| 1 | {med1:.2f} | {min(workers[1]):.2f}..{max(workers[1]):.2f} |",
+        f"| 2 | {med2:.2f} | {min(workers[2]):.2f}..{max(workers[2]):.2f} |",
+        "",
+        f"Speed-up 2 vs 1 worker: median {par:.2f}x (per-rep {', '.join(f'{s:.2f}' for s in speedups)}); "
+        "includes LocalCluster start-up and the devkit load on each worker.",
+        "",
+        "## Projection to nuScenes scale (32k samples x 4 rules x 415 anchors, 2 workers)",
+        "",
+        f"- labels: {n_proj} x {full_ms * scale:.1f} ms (linear in K from K = {rules['K']}) = {lab_s / 60:.1f} min on one core,",
+        f"  {lab_s / par / 60:.1f} min on 2 workers at the measured {par:.2f}x;",
+        f"- cpu rasters: {n_proj} x {rasters[('cpu', True)]:.1f} ms = {ras_s / 60:.1f} min on one core, {ras_s / par / 60:.1f} min on 2 workers;",
+        f"- total about {(lab_s + ras_s) / par / 60:.1f} min (target <= 10 min). Real maps are larger than the synthetic",
+        "  ones; the STRtree queries keep the per-sample cost close to flat in map size, the devkit raster does not.",
+        "",
+    ]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text("\n".join(lines))
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

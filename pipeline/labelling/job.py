@@ -1,0 +1,739 @@
+"""The `shift-label build` job: samples, anchors, rasters and rule labels on dask.distributed.
+
+Layout and caching (the design behind resume and "a changed rule re-labels only that rule"):
+
+    <out>/cache/base-<base_key>/            everything that depends only on the *base*: the
+        base.json                             dataroot identity, the anchor config (K, pkl, seed),
+        samples.parquet, anchors.npy/.json    the raster config, the chunk size, the schema version
+        sample_failures.parquet
+        rasters/<split>-<shard>.npy (+ .done.json marker with the shard's failures)
+        labels/rule=<id>/sha=<rule sha256[:16]>/split=<split>/part-<shard>.parquet (+ .done.json)
+    <out>/<dataset_id>/                     the artifact of ARTIFACTS.md, assembled by hard links
+                                            (copy where links fail) from the cache, manifest last
+
+Every cache file is written to a hidden temp name and ``os.replace``d; a chunk counts as done
+when its ``.done.json`` marker (written after the part) exists and the part's Parquet footer
+reads back with the marker's row count. Re-running after a kill or a lost worker therefore runs
+only the chunks without markers and never duplicates rows (part names are deterministic per
+chunk). A rule whose sha256 changed gets a new ``sha=`` directory: only its chunks run; the
+other rules' parts are reused. A corrupt cached part is a hard error naming the file.
+
+Tasks are chunks of ``chunk_size`` samples of one split (about 1-2 s each); a worker loads the
+devkit, the map indexes, the rules and the rasterizer once (``_worker_state``) and writes its own
+files, so nothing but small summaries travels back to the client.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from pipeline.labelling.anchors import (
+    AnchorSet,
+    closest_anchor,
+    cover_exactly_k,
+    load_anchor_pkl,
+    read_anchors,
+    save_anchors,
+)
+from pipeline.labelling.manifest import (
+    BuildError,
+    atomic_write_json,
+    canonical_hash,
+    dataroot_identity,
+    dataset_id,
+    library_versions,
+    tmp_path_for,
+    utc_now,
+)
+from pipeline.labelling.raster import RasterConfig, get_preset
+from pipeline.labelling.samples import VERSION_SPLITS, Failure, collect_samples, failures_table
+from pipeline.labelling.schema import (
+    ARTIFACT_SCHEMA_VERSION,
+    LABELS_SCHEMA,
+    RULE_SETS,
+    SAMPLES_SCHEMA,
+    labels_part_path,
+    raster_file_name,
+)
+
+DEFAULT_CHUNK_SIZE = 64
+
+
+@dataclass
+class BuildConfig:
+    """Everything `shift-label build` takes (see the CLI for the meaning of each option)."""
+
+    dataroot: str
+    version: str
+    out: str
+    rules_dir: str = "rules"
+    rules: tuple[str, ...] | None = None  # None: every approved rule in rules_dir
+    raster: str = "cpu"
+    anchors_k: int = 415
+    anchors_pkl: str | None = None
+    workers: int | None = None  # None: one per core; 0: in-process, serial
+    scheduler: str | None = None
+    seed: int = 0
+    chunk_size: int = DEFAULT_CHUNK_SIZE
+    max_cover: int = 8000
+    limit: int | None = None  # N strided tokens of each split (quick builds, tests, benches)
+    quiet: bool = False
+
+
+@dataclass(frozen=True)
+class ChunkSpec:
+    """One task: a chunk of one split, and which of its outputs are missing."""
+
+    dataroot: str
+    version: str
+    split: str
+    shard: int
+    sample_idx: tuple[int, ...]
+    tokens: tuple[str, ...]
+    base_dir: str
+    rules_dir: str
+    rules_todo: tuple[tuple[str, str], ...]  # (rule id, sha256) to label
+    raster: dict | None  # RasterConfig fields when the raster shard is missing
+
+
+@dataclass
+class BuildResult:
+    dataset_dir: Path
+    dataset_id: str
+    manifest: dict
+    chunks_run: int = 0
+    chunks_skipped: int = 0
+    timings: dict = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- cache paths
+
+
+def rule_cache_dir(base_dir: Path, rule_id: str, sha: str, split: str) -> Path:
+    return Path(base_dir) / "labels" / f"rule={rule_id}" / f"sha={sha[:16]}" / f"split={split}"
+
+
+def label_part(base_dir: Path, rule_id: str, sha: str, split: str, shard: int) -> Path:
+    return rule_cache_dir(base_dir, rule_id, sha, split) / f"part-{shard:05d}.parquet"
+
+
+def raster_part(base_dir: Path, split: str, shard: int) -> Path:
+    return Path(base_dir) / "rasters" / raster_file_name(split, shard)
+
+
+def marker_of(part: Path) -> Path:
+    return part.with_name(part.name.rsplit(".", 1)[0] + ".done.json")
+
+
+def _part_done(part: Path, expect_rows: int | None = None) -> bool:
+    """True when the part and its marker exist and agree; raises BuildError on a corrupt part."""
+    marker = marker_of(part)
+    if not (marker.exists() and part.exists()):
+        return False
+    try:
+        meta = json.loads(marker.read_text())
+    except json.JSONDecodeError:
+        return False  # a marker is written atomically; an unreadable one is treated as absent
+    try:
+        if part.suffix == ".parquet":
+            rows = pq.read_metadata(part).num_rows
+        else:
+            rows = int(np.load(part, mmap_mode="r").shape[0])
+    except Exception as exc:
+        raise BuildError(
+            f"corrupt cached part {part} ({type(exc).__name__}: {exc}); delete it and its "
+            f"{marker.name} and re-run the build to recompute that chunk"
+        ) from None
+    if rows != meta.get("rows") or (expect_rows is not None and rows != expect_rows and part.suffix == ".npy"):
+        raise BuildError(
+            f"cached part {part} has {rows} rows but its marker says {meta.get('rows')}; delete both and re-run"
+        )
+    return True
+
+
+def _marker_failures(part: Path) -> list[Failure]:
+    meta = json.loads(marker_of(part).read_text())
+    return [Failure(**f) for f in meta.get("failures", [])]
+
+
+# ----------------------------------------------------------------------------- worker side
+
+_WORKER_STATE: dict = {}
+
+
+def _apply_devkit_shims() -> None:
+    try:
+        from pipeline import devkit_compat
+    except ImportError:  # the shims module ships with the world package
+        return
+    devkit_compat.apply()
+
+
+def load_devkit(dataroot: str, version: str):
+    """(NuScenes, PredictHelper) with the project's devkit shims applied."""
+    _apply_devkit_shims()
+    from nuscenes import NuScenes
+    from nuscenes.prediction import PredictHelper
+
+    nusc = NuScenes(version=version, dataroot=dataroot, verbose=False)
+    return nusc, PredictHelper(nusc)
+
+
+def _worker_state(dataroot: str, version: str) -> dict:
+    """Per-process cache: the devkit, context builder, rasterizers, rules and anchors, loaded once."""
+    key = (dataroot, version)
+    state = _WORKER_STATE.get(key)
+    if state is None:
+        nusc, helper = load_devkit(dataroot, version)
+        state = {"nusc": nusc, "helper": helper, "builder": None, "rasterizers": {}, "rules": {}, "anchors": {}}
+        _WORKER_STATE.clear()  # one dataset per worker process at a time
+        _WORKER_STATE[key] = state
+    return state
+
+
+def _context_builder(state: dict):
+    if state["builder"] is None:
+        from pipeline.rulekit.context import ContextBuilder
+
+        state["builder"] = ContextBuilder(state["nusc"], state["helper"], map_indexes=None)
+    return state["builder"]
+
+
+def _rasterizer(state: dict, cfg: dict):
+    key = canonical_hash(cfg)
+    if key not in state["rasterizers"]:
+        from pipeline.labelling.raster import DevkitRasterizer
+
+        state["rasterizers"][key] = DevkitRasterizer(state["helper"], RasterConfig(**cfg))
+    return state["rasterizers"][key]
+
+
+def _rules(state: dict, rules_dir: str, wanted: tuple[tuple[str, str], ...]) -> list:
+    key = (rules_dir, wanted)
+    if key not in state["rules"]:
+        from pipeline.rulekit.loader import load_rules
+
+        loaded = {r.id: r for r in load_rules(rules_dir, select=[rid for rid, _ in wanted])}
+        rules = []
+        for rid, sha in wanted:
+            rule = loaded[rid]
+            if rule.sha256 != sha:
+                raise BuildError(f"rule {rid} changed during the build (sha256 {rule.sha256[:12]} != {sha[:12]}); re-run")
+            rules.append(rule)
+        state["rules"][key] = rules
+    return state["rules"][key]
+
+
+def _anchors(state: dict, base_dir: str) -> np.ndarray:
+    if base_dir not in state["anchors"]:
+        state["anchors"][base_dir] = read_anchors(base_dir).anchors.astype(np.float64)
+    return state["anchors"][base_dir]
+
+
+def _failure(token: str, stage: str, exc: BaseException, split: str, rule: str = "") -> Failure:
+    return Failure(token, stage, type(exc).__name__, (str(exc) or repr(exc))[:500], split, rule)
+
+
+def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path_for(path)
+    pq.write_table(table, tmp)
+    os.replace(tmp, path)
+
+
+def _write_npy_atomic(arr: np.ndarray, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = tmp_path_for(path)
+    with open(tmp, "wb") as fh:
+        np.save(fh, arr)
+    os.replace(tmp, path)
+
+
+def _write_marker(part: Path, rows: int, failures: list[Failure], extra: dict | None = None) -> None:
+    atomic_write_json(marker_of(part), {"rows": rows, "failures": [f.__dict__ for f in failures], **(extra or {})})
+
+
+def labels_table(sample_idx: np.ndarray, tokens: list[str], rule_hash: str, masks: np.ndarray, k: int) -> pa.Table:
+    """One labels part: masks bool [n, K] -> the LABELS_SCHEMA columns."""
+    masks = np.asarray(masks, dtype=bool).reshape(-1, k)
+    n = masks.shape[0]
+    offsets = pa.array(np.arange(0, (n + 1) * k, k, dtype=np.int32))
+    compliant = pa.ListArray.from_arrays(offsets, pa.array(masks.reshape(-1)))
+    n_compliant = masks.sum(axis=1).astype(np.int16)
+    return pa.table(
+        {
+            "sample_idx": pa.array(np.asarray(sample_idx, dtype=np.int32)),
+            "token": pa.array(list(tokens), pa.string()),
+            "rule_hash": pa.array([rule_hash] * n, pa.string()),
+            "n_compliant": pa.array(n_compliant),
+            # "active": the rule constrained this sample (at least one anchor violates it); an
+            # inactive rule is all-True, as ARTIFACTS.md requires.
+            "active": pa.array(n_compliant < k),
+            "compliant": compliant,
+        },
+        schema=LABELS_SCHEMA,
+    )
+
+
+def _label_rules(state: dict, spec: ChunkSpec, anchors: np.ndarray) -> dict:
+    """Build each sample's context once, run every missing rule, write one part per rule."""
+    from pipeline.rulekit.execute import label_sample
+
+    rules = _rules(state, spec.rules_dir, spec.rules_todo)
+    builder = _context_builder(state)
+    k = anchors.shape[0]
+    rows = {r.id: [] for r in rules}
+    masks = {r.id: [] for r in rules}
+    fails: dict[str, list[Failure]] = {r.id: [] for r in rules}
+    for idx, token in zip(spec.sample_idx, spec.tokens, strict=True):
+        inst, samp = token.split("_")
+        try:
+            ctx = builder.build(inst, samp, anchors)
+        except Exception as exc:  # recorded per rule: the sample has no label for any of them
+            for r in rules:
+                fails[r.id].append(_failure(token, "context", exc, spec.split, r.id))
+            continue
+        for r in rules:
+            try:
+                mask = np.asarray(label_sample([r], ctx)[r.id])
+                if mask.shape != (k,) or mask.dtype != bool:
+                    raise TypeError(f"rule returned {mask.dtype}{list(mask.shape)}, expected bool[{k}]")
+            except Exception as exc:
+                fails[r.id].append(_failure(token, "rule", exc, spec.split, r.id))
+                continue
+            rows[r.id].append(idx)
+            masks[r.id].append(mask)
+    token_of = dict(zip(spec.sample_idx, spec.tokens, strict=True))
+    n_fail = 0
+    for r in rules:
+        idx = np.asarray(rows[r.id], dtype=np.int32)
+        m = np.stack(masks[r.id]) if masks[r.id] else np.zeros((0, k), bool)
+        part = label_part(Path(spec.base_dir), r.id, r.sha256, spec.split, spec.shard)
+        _write_parquet_atomic(labels_table(idx, [token_of[i] for i in rows[r.id]], r.sha256, m, k), part)
+        _write_marker(part, len(idx), fails[r.id])
+        n_fail += len(fails[r.id])
+    return {"label_failures": n_fail}
+
+
+def _render_rasters(state: dict, spec: ChunkSpec) -> dict:
+    cfg = RasterConfig(**spec.raster)
+    rasterizer = _rasterizer(state, spec.raster)
+    out = np.zeros((len(spec.tokens), *cfg.shape), dtype=np.uint8)
+    fails: list[Failure] = []
+    for row, token in enumerate(spec.tokens):
+        inst, samp = token.split("_")
+        try:
+            out[row] = rasterizer.render(inst, samp)
+        except Exception as exc:  # the row stays black; the failure says so
+            fails.append(_failure(token, "raster", exc, spec.split))
+    part = raster_part(Path(spec.base_dir), spec.split, spec.shard)
+    _write_npy_atomic(out, part)
+    _write_marker(part, len(spec.tokens), fails)
+    return {"raster_failures": len(fails)}
+
+
+def run_chunk(spec: ChunkSpec) -> dict:
+    """Task body (runs on a worker): the chunk's missing raster shard and rule parts."""
+    state = _worker_state(spec.dataroot, spec.version)
+    result = {"split": spec.split, "shard": spec.shard, "n": len(spec.tokens), "pid": os.getpid()}
+    t0 = time.perf_counter()
+    if spec.raster is not None:
+        result.update(_render_rasters(state, spec))
+    t1 = time.perf_counter()
+    if spec.rules_todo:
+        result.update(_label_rules(state, spec, _anchors(state, spec.base_dir)))
+    t2 = time.perf_counter()
+    result["t_raster"], result["t_labels"] = t1 - t0, t2 - t1
+    return result
+
+
+# ----------------------------------------------------------------------------- client side
+
+
+def _say(cfg: BuildConfig, msg: str) -> None:
+    if not cfg.quiet:
+        from rich.console import Console
+
+        Console(stderr=True).print(msg, highlight=False)
+
+
+def _validate_inputs(cfg: BuildConfig):
+    """Everything that can be checked before anything is written; returns (dataroot, rules)."""
+    if cfg.version not in VERSION_SPLITS:
+        raise BuildError(f"unknown --version {cfg.version!r}; use one of {', '.join(VERSION_SPLITS)}")
+    dataroot = Path(cfg.dataroot).resolve()
+    if not dataroot.is_dir():
+        raise BuildError(f"--dataroot {cfg.dataroot} does not exist; point it at a nuScenes root (or run `shift-label world`)")
+    if not (dataroot / cfg.version).is_dir():
+        present = sorted(p.name for p in dataroot.glob("v1.0-*") if p.is_dir())
+        raise BuildError(
+            f"{dataroot} has no {cfg.version}/ table directory (found: {', '.join(present) or 'none'}); "
+            f"pass the --version that the dataroot holds"
+        )
+    try:
+        get_preset(cfg.raster)
+    except ValueError as exc:
+        raise BuildError(str(exc)) from None
+    if cfg.anchors_k < 1:
+        raise BuildError("--anchors-k must be positive")
+    if cfg.chunk_size < 1:
+        raise BuildError("--chunk-size must be positive")
+    from pipeline.rulekit.loader import RuleIntegrityError, load_rules
+
+    rules_dir = Path(cfg.rules_dir).resolve()
+    if not rules_dir.is_dir():
+        raise BuildError(f"--rules-dir {cfg.rules_dir} does not exist")
+    try:
+        rules = load_rules(rules_dir, select=list(cfg.rules) if cfg.rules else None)
+    except RuleIntegrityError as exc:
+        raise BuildError(f"rule integrity check failed: {exc}") from None
+    except (KeyError, ValueError, FileNotFoundError) as exc:
+        raise BuildError(f"cannot load rules from {rules_dir}: {exc}") from None
+    if not rules:
+        raise BuildError(f"no approved rules in {rules_dir}; approve one with `shift-rules review`")
+    return dataroot, rules_dir, rules
+
+
+def _base_key(identity: dict, cfg: BuildConfig, raster: RasterConfig, pkl_sha: str | None) -> str:
+    return canonical_hash(
+        {
+            "identity": identity,
+            "anchors": {"k": cfg.anchors_k, "pkl": pkl_sha, "seed": cfg.seed, "max_cover": cfg.max_cover},
+            "raster": raster.as_dict(),
+            "chunk_size": cfg.chunk_size,
+            "limit": cfg.limit,
+            "seed": cfg.seed,
+            "schema_version": ARTIFACT_SCHEMA_VERSION,
+        }
+    )[:16]
+
+
+def _build_base(cfg: BuildConfig, nusc, helper, dataroot: Path, base_dir: Path, raster: RasterConfig, timings: dict) -> None:
+    """samples.parquet + anchors + sample failures of the base (computed in memory, then written)."""
+    from rich.progress import Progress
+
+    from pipeline.labelling.samples import split_tokens
+
+    t0 = time.perf_counter()
+    n_tokens = len(split_tokens(str(dataroot), cfg.version, cfg.limit))
+    with Progress(disable=cfg.quiet, transient=True) as prog:
+        task = prog.add_task("samples", total=n_tokens)
+        tab, failures = collect_samples(
+            nusc, helper, str(dataroot), cfg.version, cfg.seed, progress=lambda: prog.advance(task), limit=cfg.limit
+        )
+    if len(tab) == 0:
+        raise BuildError(f"the challenge split of {cfg.version} in {dataroot} has no usable samples")
+    timings["samples"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    roles = tab.role_array()
+    if cfg.anchors_pkl:
+        try:
+            aset = load_anchor_pkl(cfg.anchors_pkl)
+        except ValueError as exc:
+            raise BuildError(str(exc)) from None
+    else:
+        train = tab.future[roles == "train"]
+        try:
+            aset = cover_exactly_k(train, cfg.anchors_k, max_cover=cfg.max_cover, seed=cfg.seed)
+        except ValueError as exc:
+            raise BuildError(str(exc)) from None
+    gt_class, gt_distance = closest_anchor(tab.future, aset.anchors)
+    timings["anchors"] = time.perf_counter() - t0
+
+    n = len(tab)
+    splits = np.asarray(tab.split, dtype=object)
+    raster_file = np.empty(n, dtype=object)
+    raster_row = np.zeros(n, dtype=np.int32)
+    for split in VERSION_SPLITS[cfg.version]:
+        idx = np.flatnonzero(splits == split)
+        for j, i in enumerate(idx):
+            raster_file[i] = raster_file_name(split, j // cfg.chunk_size)
+            raster_row[i] = j % cfg.chunk_size
+    table = pa.table(
+        {
+            "sample_idx": pa.array(np.arange(n, dtype=np.int32)),
+            "token": tab.token,
+            "instance_token": tab.instance_token,
+            "sample_token": tab.sample_token,
+            "split": tab.split,
+            "role": tab.role,
+            "location": tab.location,
+            "city": tab.city,
+            "scene_name": tab.scene_name,
+            "timestamp_us": pa.array(tab.timestamp_us, pa.int64()),
+            "x": tab.x,
+            "y": tab.y,
+            "yaw": tab.yaw,
+            "velocity": tab.velocity,
+            "acceleration": tab.acceleration,
+            "yaw_rate": tab.yaw_rate,
+            "state_nan_mask": tab.state_nan_mask,
+            "future": pa.FixedSizeListArray.from_arrays(pa.array(tab.future.reshape(-1)), 24),
+            "gt_class": gt_class,
+            "gt_distance": gt_distance,
+            "raster_file": raster_file.tolist(),
+            "raster_row": raster_row,
+        },
+        schema=SAMPLES_SCHEMA,
+    )
+    base_dir.mkdir(parents=True, exist_ok=True)
+    save_anchors(aset, base_dir)
+    _write_parquet_atomic(failures_table(failures), base_dir / "sample_failures.parquet")
+    _write_parquet_atomic(table, base_dir / "samples.parquet")
+    atomic_write_json(base_dir / "base.json", {"created_utc": utc_now(), "timings_s": dict(timings), "rows": n})
+
+
+def _plan_chunks(samples: pa.Table, cfg: BuildConfig, dataroot: Path, rules_dir: Path, base_dir: Path, rules, raster: RasterConfig):
+    """(pending ChunkSpecs, number of chunks already complete, chunk index of every split)."""
+    splits = np.asarray(samples.column("split").to_pylist(), dtype=object)
+    tokens = np.asarray(samples.column("token").to_pylist(), dtype=object)
+    pending, skipped, layout = [], 0, []
+    for split in VERSION_SPLITS[cfg.version]:
+        idx = np.flatnonzero(splits == split)
+        for shard, s in enumerate(range(0, len(idx), cfg.chunk_size)):
+            rows = idx[s : s + cfg.chunk_size]
+            layout.append((split, shard, len(rows)))
+            todo = tuple((r.id, r.sha256) for r in rules if not _part_done(label_part(base_dir, r.id, r.sha256, split, shard)))
+            raster_missing = not _part_done(raster_part(base_dir, split, shard), expect_rows=len(rows))
+            if not todo and not raster_missing:
+                skipped += 1
+                continue
+            pending.append(
+                ChunkSpec(
+                    dataroot=str(dataroot),
+                    version=cfg.version,
+                    split=split,
+                    shard=shard,
+                    sample_idx=tuple(int(i) for i in rows),
+                    tokens=tuple(tokens[rows]),
+                    base_dir=str(base_dir),
+                    rules_dir=str(rules_dir),
+                    rules_todo=todo,
+                    raster=raster.as_dict() if raster_missing else None,
+                )
+            )
+    return pending, skipped, layout
+
+
+def _run_serial(pending: list[ChunkSpec], on_done) -> None:
+    for spec in pending:
+        on_done(run_chunk(spec))
+
+
+def _run_dask(pending: list[ChunkSpec], cfg: BuildConfig, on_done) -> None:
+    import logging
+
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if cfg.scheduler:
+        try:
+            client = Client(cfg.scheduler, timeout="10s")
+        except (OSError, TimeoutError) as exc:
+            raise BuildError(f"cannot reach the Dask scheduler at {cfg.scheduler}: {exc}") from None
+    else:
+        n_workers = cfg.workers or os.cpu_count() or 1
+        cluster = LocalCluster(
+            processes=True,
+            n_workers=n_workers,
+            threads_per_worker=1,
+            dashboard_address="127.0.0.1:0",
+            silence_logs=logging.ERROR,
+        )
+        client = Client(cluster)
+    try:
+        _say(cfg, f"Dask dashboard: {client.dashboard_link}")
+        futures = [client.submit(run_chunk, spec, key=f"chunk-{spec.split}-{spec.shard}-{os.getpid()}", pure=False) for spec in pending]
+        first_error: BaseException | None = None
+        for fut in as_completed(futures):
+            try:
+                on_done(fut.result())
+            except Exception as exc:
+                first_error = first_error or exc
+        if first_error is not None:
+            raise first_error
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def _link(src: Path, dst: Path) -> None:
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        shutil.copy2(src, dst)
+
+
+def build(cfg: BuildConfig) -> BuildResult:
+    """Run the whole build; returns the dataset directory. Raises BuildError on bad input."""
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    dataroot, rules_dir, rules = _validate_inputs(cfg)
+    raster = get_preset(cfg.raster)
+    identity = dataroot_identity(dataroot, cfg.version)
+    pkl_sha = None
+    if cfg.anchors_pkl:
+        from pipeline.labelling.manifest import file_sha256
+
+        if not Path(cfg.anchors_pkl).is_file():
+            raise BuildError(f"--anchors-pkl {cfg.anchors_pkl} does not exist")
+        pkl_sha = file_sha256(Path(cfg.anchors_pkl))
+    out = Path(cfg.out).resolve()
+    base_dir = out / "cache" / f"base-{_base_key(identity, cfg, raster, pkl_sha)}"
+
+    if not (base_dir / "base.json").exists():
+        try:
+            nusc, helper = load_devkit(str(dataroot), cfg.version)
+        except (AssertionError, FileNotFoundError, KeyError, json.JSONDecodeError) as exc:
+            raise BuildError(f"the devkit cannot load {cfg.version} from {dataroot}: {type(exc).__name__}: {exc}") from None
+        _build_base(cfg, nusc, helper, dataroot, base_dir, raster, timings)
+        del nusc, helper
+    else:
+        prev = json.loads((base_dir / "base.json").read_text())
+        timings.update({k: 0.0 for k in prev.get("timings_s", {})})
+        _say(cfg, f"reusing samples and anchors from {base_dir.relative_to(out)}")
+    aset: AnchorSet = read_anchors(base_dir)
+    samples = pq.read_table(base_dir / "samples.parquet")
+
+    ds_id = dataset_id(identity, aset.sha256, [(r.id, r.sha256) for r in rules], raster.as_dict())
+    ds_dir = out / ds_id
+    if (ds_dir / "manifest.json").exists():
+        _say(cfg, f"{ds_id} is already built")
+        return BuildResult(ds_dir, ds_id, json.loads((ds_dir / "manifest.json").read_text()))
+
+    pending, skipped, layout = _plan_chunks(samples, cfg, dataroot, rules_dir, base_dir, rules, raster)
+    n_pending = sum(len(s.tokens) for s in pending)
+    _say(cfg, f"{len(layout)} chunks: {len(pending)} to run ({n_pending} samples), {skipped} complete in the cache")
+    t0 = time.perf_counter()
+    task_times = {"t_raster": 0.0, "t_labels": 0.0}
+    if pending:
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
+
+        with Progress(
+            TextColumn("labelling"), BarColumn(), MofNCompleteColumn(), TextColumn("samples"),
+            TimeElapsedColumn(), TimeRemainingColumn(), disable=cfg.quiet,
+        ) as prog:
+            task = prog.add_task("labelling", total=n_pending)
+
+            def on_done(res: dict) -> None:
+                prog.advance(task, res["n"])
+                task_times["t_raster"] += res["t_raster"]
+                task_times["t_labels"] += res["t_labels"]
+
+            try:
+                if cfg.workers == 0 and not cfg.scheduler:
+                    _run_serial(pending, on_done)
+                else:
+                    _run_dask(pending, cfg, on_done)
+            except BuildError:
+                raise
+            except Exception as exc:  # a whole task failed (per-sample errors never get here)
+                raise BuildError(
+                    f"a labelling task failed ({format_exception(exc)}); finished chunks are kept in "
+                    f"{base_dir}, re-run the same command to resume"
+                ) from exc
+    wall = time.perf_counter() - t0
+    busy = task_times["t_raster"] + task_times["t_labels"]
+    # Wall time split in proportion to the workers' busy time in each stage.
+    timings["rasters"] = wall * task_times["t_raster"] / busy if busy else 0.0
+    timings["labels"] = wall * task_times["t_labels"] / busy if busy else 0.0
+
+    manifest = _assemble(cfg, out, ds_dir, base_dir, samples, aset, rules, raster, identity, layout, timings, t_start)
+    return BuildResult(ds_dir, ds_id, manifest, len(pending), skipped, timings)
+
+
+def _assemble(cfg, out, ds_dir, base_dir, samples, aset, rules, raster, identity, layout, timings, t_start) -> dict:
+    """Link the cache into a fresh dataset dir, write failures, then the manifest, then rename."""
+    tmp = out / f".{ds_dir.name}.tmp-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    for name in ("anchors.npy", "anchors.json", "samples.parquet"):
+        _link(base_dir / name, tmp / name)
+    failures: list[Failure] = []
+    f_samples = pq.read_table(base_dir / "sample_failures.parquet").to_pylist()
+    failures += [Failure(**f) for f in f_samples]
+    label_rows: dict[str, int] = {}
+    for split, shard, _n in layout:
+        rp = raster_part(base_dir, split, shard)
+        _link(rp, tmp / "rasters" / rp.name)
+        failures += _marker_failures(rp)
+        for r in rules:
+            lp = label_part(base_dir, r.id, r.sha256, split, shard)
+            _link(lp, tmp / labels_part_path(split, r.id, shard))
+            label_rows[r.id] = label_rows.get(r.id, 0) + json.loads(marker_of(lp).read_text())["rows"]
+            failures += _marker_failures(lp)
+    _write_parquet_atomic(failures_table(failures), tmp / "failures.parquet")
+    roles = samples.column("role").to_pylist()
+    timings["total"] = time.perf_counter() - t_start
+    manifest = {
+        "schema_version": ARTIFACT_SCHEMA_VERSION,
+        "dataset_id": ds_dir.name,
+        "created_utc": utc_now(),
+        "dataroot": cfg.dataroot,
+        "version": cfg.version,
+        "input_hashes": {"tables": identity["tables"], "maps": identity["maps"]},
+        "anchors": {k: v for k, v in aset.meta().items()},
+        "rules": [{"id": r.id, "sha256": r.sha256, "rule_set": r.rule_set} for r in rules],
+        "rule_sets": _rule_sets(rules),
+        "raster": raster.as_dict(),
+        "counts": {
+            "samples": {role: roles.count(role) for role in ("train", "val", "test")},
+            "samples_by_split": {s: int(n) for s, n in _count(samples.column("split").to_pylist()).items()},
+            "failures": len(failures),
+            "failures_by_stage": _count([f.stage for f in failures]),
+            "label_rows": label_rows,
+            "chunks": len(layout),
+        },
+        "timings_s": {k: round(v, 3) for k, v in timings.items()},
+        "versions": library_versions(),
+        "config": {
+            "anchors_k": cfg.anchors_k, "anchors_pkl": cfg.anchors_pkl, "seed": cfg.seed,
+            "chunk_size": cfg.chunk_size, "max_cover": cfg.max_cover, "limit": cfg.limit, "workers": cfg.workers,
+            "scheduler": cfg.scheduler, "rules_dir": cfg.rules_dir, "base_cache": str(base_dir.relative_to(out)),
+        },
+    }
+    atomic_write_json(tmp / "manifest.json", manifest)
+    if ds_dir.exists():  # an incomplete earlier assembly (no manifest): replace it
+        shutil.rmtree(ds_dir)
+    os.replace(tmp, ds_dir)
+    return manifest
+
+
+def _rule_sets(rules) -> dict[str, list[str]]:
+    """{rule_set: [rule ids]} of the selected rules, the paper's sets first (RULE_SETS order)."""
+    out: dict[str, list[str]] = {name: [] for name in RULE_SETS}
+    for r in rules:
+        out.setdefault(r.rule_set, []).append(r.id)
+    return {name: ids for name, ids in out.items() if ids}
+
+
+def _count(values: list[str]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in values:
+        out[v] = out.get(v, 0) + 1
+    return out
+
+
+def format_exception(exc: BaseException) -> str:
+    return "".join(traceback.format_exception_only(type(exc), exc)).strip()

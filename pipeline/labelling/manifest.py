@@ -1,0 +1,108 @@
+"""Content hashes, dataset ids, atomic writes and the build manifest."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import uuid
+from datetime import UTC, datetime
+from importlib import metadata
+from pathlib import Path
+
+from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION
+
+
+class BuildError(RuntimeError):
+    """A build input or state problem; the message names the problem and the fix."""
+
+
+def canonical_hash(obj) -> str:
+    """sha256 of the canonical JSON (sorted keys, no whitespace) of ``obj``."""
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def file_sha256(path: Path, block: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(block):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _hash_files(files: list[Path], root: Path) -> str:
+    return canonical_hash([[str(f.relative_to(root)), file_sha256(f)] for f in sorted(files)])
+
+
+def dataroot_identity(dataroot: Path, version: str) -> dict:
+    """{"version", "tables", "maps"}: hashes of the table JSONs and the map-expansion/prediction JSONs.
+
+    Also parses every map JSON, so a corrupt one is reported here, before anything is written.
+    """
+    table_dir = dataroot / version
+    tables = sorted(table_dir.glob("*.json"))
+    if not tables:
+        raise BuildError(f"no table JSONs in {table_dir}: is --dataroot a nuScenes root holding {version}/?")
+    maps = sorted((dataroot / "maps" / "expansion").glob("*.json"))
+    pred = dataroot / "maps" / "prediction" / "prediction_scenes.json"
+    if not maps:
+        raise BuildError(
+            f"no map-expansion JSONs in {dataroot / 'maps' / 'expansion'}: install the nuScenes map expansion (v1.3) there"
+        )
+    if not pred.exists():
+        raise BuildError(f"{pred} is missing: the prediction challenge split ships with the map expansion")
+    for f in [*maps, pred]:
+        try:
+            with open(f) as fh:
+                json.load(fh)
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise BuildError(f"corrupt map JSON {f}: {exc}; restore the file (re-download or regenerate the world)") from None
+    return {"version": version, "tables": _hash_files(tables, dataroot), "maps": _hash_files([*maps, pred], dataroot)}
+
+
+def dataset_id(identity: dict, anchors_sha: str, rules: list[tuple[str, str]], raster: dict) -> str:
+    """``ds-`` + 12 hex of the hash over everything that changes the dataset's content."""
+    return "ds-" + canonical_hash(
+        {
+            "dataroot": identity,
+            "anchors": anchors_sha,
+            "rules": sorted([list(r) for r in rules]),
+            "raster": raster,
+            "schema_version": ARTIFACT_SCHEMA_VERSION,
+        }
+    )[:12]
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+    with open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def atomic_write_json(path: Path, obj) -> None:
+    atomic_write_bytes(path, json.dumps(obj, indent=2, sort_keys=True).encode())
+
+
+def tmp_path_for(path: Path) -> Path:
+    """A hidden sibling temp name (pyarrow and DuckDB globs skip dot-files)."""
+    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def library_versions() -> dict:
+    out = {"python": platform.python_version()}
+    for dist in ("numpy", "shapely", "nuscenes-devkit", "pyarrow", "dask", "distributed", "duckdb"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = None
+    return out
+
+
+def utc_now() -> str:
+    return datetime.now(UTC).isoformat(timespec="seconds")

@@ -1,0 +1,94 @@
+"""`shift-label stats`: DuckDB queries over one dataset directory's Parquet tables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from pipeline.labelling.manifest import BuildError
+from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION
+
+
+def _connect(ds_dir: Path):
+    import duckdb
+
+    manifest_path = ds_dir / "manifest.json"
+    if not manifest_path.exists():
+        raise BuildError(f"{ds_dir} has no manifest.json: it is not a complete dataset (re-run `shift-label build`)")
+    manifest = json.loads(manifest_path.read_text())
+    if manifest.get("schema_version") != ARTIFACT_SCHEMA_VERSION:
+        raise BuildError(
+            f"{ds_dir} has artifact schema {manifest.get('schema_version')}, this tool reads "
+            f"{ARTIFACT_SCHEMA_VERSION}; re-run `shift-label build`"
+        )
+    con = duckdb.connect()
+    labels_glob = str(ds_dir / "labels" / "**" / "*.parquet").replace("'", "''")
+    samples = str(ds_dir / "samples.parquet").replace("'", "''")
+    try:
+        con.execute(f"CREATE VIEW labels AS SELECT * FROM read_parquet('{labels_glob}', hive_partitioning = true)")
+        con.execute(f"CREATE VIEW samples AS SELECT * FROM read_parquet('{samples}')")
+    except duckdb.Error as exc:
+        raise BuildError(f"cannot read the Parquet tables of {ds_dir}: {exc}") from None
+    return con, manifest
+
+
+def _rows(con, sql: str) -> tuple[list[str], list[tuple]]:
+    import duckdb
+
+    try:
+        cur = con.execute(sql)
+    except duckdb.Error as exc:
+        raise BuildError(f"query failed (corrupt or foreign Parquet?): {exc}") from None
+    return [d[0] for d in cur.description], cur.fetchall()
+
+
+def compute_stats(ds_dir: str | Path) -> dict[str, tuple[list[str], list[tuple]]]:
+    """{table name: (column names, rows)} for the three questions of the issue (and a unified row).
+
+    - compliance: share of compliant anchors per rule x split x city;
+    - activity: share of samples where the rule rules out at least one anchor, per rule x split;
+    - informativeness: share of samples whose ground-truth anchor violates the rule (and the
+      unified label, the AND over all rules), per rule x split.
+    """
+    ds_dir = Path(ds_dir)
+    con, manifest = _connect(ds_dir)
+    k = int(manifest["anchors"]["K"])
+    out = {}
+    out["compliance"] = _rows(
+        con,
+        f"""
+        SELECT l.rule, l.split, s.city, count(*) AS samples,
+               round(sum(l.n_compliant) / (count(*) * {k}.0), 4) AS compliant_anchor_rate
+        FROM labels l JOIN samples s USING (sample_idx)
+        GROUP BY ALL ORDER BY ALL
+        """,
+    )
+    out["activity"] = _rows(
+        con,
+        """
+        SELECT rule, split, count(*) AS samples, round(avg(active::INT), 4) AS active_rate
+        FROM labels GROUP BY ALL ORDER BY ALL
+        """,
+    )
+    out["informativeness"] = _rows(
+        con,
+        """
+        WITH g AS (
+            SELECT l.rule, l.split, l.sample_idx, l.compliant[s.gt_class + 1] AS gt_ok
+            FROM labels l JOIN samples s USING (sample_idx)
+        )
+        SELECT rule, split, count(*) AS samples, round(avg((NOT gt_ok)::INT), 4) AS gt_violation_rate
+        FROM g GROUP BY ALL
+        UNION ALL
+        SELECT '(unified)' AS rule, split, count(*) AS samples, round(avg((NOT ok)::INT), 4)
+        FROM (SELECT split, sample_idx, bool_and(gt_ok) AS ok FROM g GROUP BY split, sample_idx)
+        GROUP BY split
+        ORDER BY 1, 2
+        """,
+    )
+    fails = ds_dir / "failures.parquet"
+    out["failures"] = _rows(
+        con,
+        f"SELECT stage, rule, error_type, count(*) AS n FROM read_parquet('{str(fails)}') GROUP BY ALL ORDER BY ALL",
+    )
+    return out

@@ -1,0 +1,241 @@
+"""`shift-label build` end to end on the mini world: the contract, resume, rule changes, bad input."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pyarrow.dataset as pads
+import pyarrow.parquet as pq
+import pytest
+from typer.testing import CliRunner
+
+from pipeline.cli.label import app
+from pipeline.labelling import job
+from pipeline.labelling.anchors import closest_anchor
+from pipeline.labelling.job import BuildConfig, build
+from pipeline.labelling.manifest import BuildError
+from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION, LABELS_SCHEMA, SAMPLES_SCHEMA
+from pipeline.rulekit.loader import DEFAULT_RULES_DIR, sha256_file
+
+LIMIT = 12  # tokens per split in the quick builds
+CHUNK = 4
+
+
+def _cfg(world, out, **kw) -> BuildConfig:
+    base = dict(
+        dataroot=str(world), version="v1.0-mini", out=str(out), rules_dir=str(DEFAULT_RULES_DIR),
+        raster="test", anchors_k=6, workers=0, limit=LIMIT, chunk_size=CHUNK, quiet=True,
+    )
+    base.update(kw)
+    return BuildConfig(**base)
+
+
+def _labels(ds: Path) -> dict[tuple[str, str], dict]:
+    """{(split, rule): {sample_idx: compliant tuple}} of a dataset dir."""
+    t = pads.dataset(ds / "labels", format="parquet", partitioning="hive").to_table()
+    out: dict[tuple[str, str], dict] = {}
+    for row in t.to_pylist():
+        key = (row["split"], row["rule"])
+        assert row["sample_idx"] not in out.setdefault(key, {}), "duplicate label row"
+        out[key][row["sample_idx"]] = tuple(row["compliant"])
+    return out
+
+
+@pytest.fixture(scope="module")
+def quick_build(mini_world, tmp_path_factory):
+    out = tmp_path_factory.mktemp("quick")
+    return build(_cfg(mini_world, out)), out
+
+
+def test_mini_artifacts_follow_the_contract(mini_artifacts):
+    ds = mini_artifacts
+    m = json.loads((ds / "manifest.json").read_text())
+    assert m["schema_version"] == ARTIFACT_SCHEMA_VERSION and m["dataset_id"] == ds.name
+    assert {r["id"] for r in m["rules"]} == {"drivable_area", "red_light", "right_of_way", "pedestrian_crossing"}
+    assert m["rule_sets"]["drivability"] == ["drivable_area"]
+    k = m["anchors"]["K"]
+    anchors = np.load(ds / "anchors.npy")
+    assert anchors.shape == (k, 12, 2) and anchors.dtype == np.float32
+
+    samples = pq.read_table(ds / "samples.parquet")
+    assert samples.schema.equals(SAMPLES_SCHEMA)
+    n = samples.num_rows
+    assert samples.column("sample_idx").to_pylist() == list(range(n))
+    assert sum(m["counts"]["samples"].values()) == n and m["counts"]["samples"]["val"] > 0
+    # mini val role = whole mini_train scenes; test role = mini_val.
+    rows = samples.select(["split", "role", "scene_name"]).to_pylist()
+    val_scenes = {r["scene_name"] for r in rows if r["role"] == "val"}
+    assert all(r["split"] == "mini_train" for r in rows if r["role"] in ("train", "val"))
+    assert all(r["role"] == "val" for r in rows if r["scene_name"] in val_scenes)
+    assert all(r["role"] == "test" for r in rows if r["split"] == "mini_val")
+
+    # GT class = brute-force closest anchor by mean point-wise L2.
+    fut = np.asarray(samples.column("future").to_pylist(), np.float32).reshape(n, 12, 2)
+    cls, dist = closest_anchor(fut, anchors)
+    np.testing.assert_array_equal(samples.column("gt_class").to_numpy(), cls)
+    i = np.arange(0, n, max(1, n // 20))
+    brute = np.linalg.norm(anchors[None] - fut[i, None], axis=-1).mean(-1).argmin(1)
+    np.testing.assert_array_equal(cls[i], brute)
+
+    # Raster rows referenced by samples exist and are the preset's shape.
+    rf = samples.column("raster_file").to_pylist()
+    rr = samples.column("raster_row").to_pylist()
+    shards = {f: np.load(ds / "rasters" / f, mmap_mode="r") for f in set(rf)}
+    assert all(s.shape[1:] == (32, 32, 3) and s.dtype == np.uint8 for s in shards.values())
+    assert all(r < shards[f].shape[0] for f, r in zip(rf, rr, strict=True))
+    assert sum(s.shape[0] for s in shards.values()) == n
+
+    # Labels: one row per (sample, rule) unless the failures table says why not.
+    failures = pq.read_table(ds / "failures.parquet").to_pylist()
+    labels = _labels(ds)
+    t = pq.read_table(next((ds / "labels").rglob("*.parquet")))
+    assert t.schema.equals(LABELS_SCHEMA)
+    split_of = samples.column("split").to_pylist()
+    for rule in m["rule_sets"]["drivability"] + m["rule_sets"]["stop"]:
+        got = sum(len(labels.get((s, rule), {})) for s in ("mini_train", "mini_val"))
+        missing = {f["token"] for f in failures if f["rule"] == rule}
+        assert got + len(missing) == n, rule
+        for (s, r), rows_ in labels.items():
+            if r == rule:
+                assert all(split_of[idx] == s and len(mask) == k for idx, mask in rows_.items())
+
+
+def test_stats_cli_prints_tables(mini_artifacts):
+    res = CliRunner().invoke(app, ["stats", "--artifacts", str(mini_artifacts)])
+    assert res.exit_code == 0, res.output
+    for word in ("Compliant-anchor rate", "ground-truth anchor violates", "drivable_area", "red_light", "(unified)", "boston"):
+        assert word in res.output
+
+
+def test_stats_numbers_match_numpy(mini_artifacts):
+    from pipeline.labelling.stats import compute_stats
+
+    tabs = compute_stats(mini_artifacts)
+    labels = pads.dataset(mini_artifacts / "labels", format="parquet", partitioning="hive").to_table()
+    samples = pq.read_table(mini_artifacts / "samples.parquet")
+    gt = samples.column("gt_class").to_numpy()
+    rows = [r for r in labels.to_pylist() if r["rule"] == "drivable_area" and r["split"] == "mini_train"]
+    expect = np.mean([not r["compliant"][gt[r["sample_idx"]]] for r in rows])
+    cols, got = tabs["informativeness"]
+    hit = [g for g in got if g[0] == "drivable_area" and g[1] == "mini_train"]
+    assert hit and hit[0][3] == pytest.approx(expect, abs=1e-4)
+
+
+def test_resume_after_a_kill_matches_a_clean_build(mini_world, quick_build, tmp_path, monkeypatch):
+    clean, _ = quick_build
+    out = tmp_path / "killed"
+    calls = {"n": 0}
+    real = job.run_chunk
+
+    def dying(spec):
+        calls["n"] += 1
+        if calls["n"] > 3:
+            raise KeyboardInterrupt("simulated kill")
+        return real(spec)
+
+    monkeypatch.setattr(job, "run_chunk", dying)
+    with pytest.raises(KeyboardInterrupt):
+        build(_cfg(mini_world, out))
+    assert not list(out.glob("ds-*/manifest.json")), "an interrupted build must not look complete"
+    monkeypatch.setattr(job, "run_chunk", real)
+    # Also lose one finished part's marker (a worker died after writing the part).
+    markers = sorted((out / "cache").rglob("labels/**/*.done.json"))
+    assert markers
+    markers[0].unlink()
+    resumed = build(_cfg(mini_world, out))
+    assert resumed.chunks_skipped >= 2 and resumed.chunks_run < resumed.chunks_run + resumed.chunks_skipped
+    assert resumed.dataset_id == clean.dataset_id
+    assert _labels(resumed.dataset_dir) == _labels(clean.dataset_dir)
+    again = build(_cfg(mini_world, out))  # idempotent: nothing to do
+    assert again.chunks_run == 0 and _labels(again.dataset_dir) == _labels(clean.dataset_dir)
+
+
+def test_changed_rule_relabels_only_that_rule(mini_world, tmp_path, monkeypatch):
+    rules = tmp_path / "rules"
+    shutil.copytree(DEFAULT_RULES_DIR, rules)
+    out = tmp_path / "out"
+    first = build(_cfg(mini_world, out, rules_dir=str(rules)))
+    # Re-approve a modified red_light (new content, new pinned hash).
+    py = rules / "red_light.py"
+    py.write_text(py.read_text() + "\n# reviewed again\n")
+    toml = rules / "red_light.toml"
+    old_sha = [ln for ln in toml.read_text().splitlines() if ln.startswith("sha256")][0]
+    toml.write_text(toml.read_text().replace(old_sha, f'sha256 = "{sha256_file(py)}"'))
+    specs = []
+    real = job.run_chunk
+    monkeypatch.setattr(job, "run_chunk", lambda spec: (specs.append(spec), real(spec))[1])
+    second = build(_cfg(mini_world, out, rules_dir=str(rules)))
+    assert second.dataset_id != first.dataset_id
+    assert specs and all(s.raster is None and [r for r, _ in s.rules_todo] == ["red_light"] for s in specs)
+    a, b = _labels(first.dataset_dir), _labels(second.dataset_dir)
+    assert a == b  # a comment does not change any label
+    assert (first.dataset_dir / "manifest.json").exists()  # the earlier dataset is untouched
+
+
+def test_corrupt_cached_part_is_a_clear_error(mini_world, tmp_path):
+    out = tmp_path / "out"
+    first = build(_cfg(mini_world, out))
+    part = sorted((out / "cache").rglob("labels/**/part-*.parquet"))[0]
+    part.write_bytes(b"not parquet")
+    shutil.rmtree(first.dataset_dir)
+    with pytest.raises(BuildError, match="corrupt cached part"):
+        build(_cfg(mini_world, out))
+    assert not list(out.glob("ds-*"))
+
+
+def test_cli_build_prints_the_dataset_dir(mini_world, tmp_path):
+    out = tmp_path / "cli"
+    res = CliRunner().invoke(app, [
+        "build", "--dataroot", str(mini_world), "--version", "v1.0-mini", "--out", str(out),
+        "--rules", "drivable_area,pedestrian_crossing", "--raster", "test", "--anchors-k", "4",
+        "--workers", "0", "--limit", "8", "--quiet",
+    ])
+    assert res.exit_code == 0, res.output
+    ds = Path(res.output.strip().splitlines()[-1])
+    m = json.loads((ds / "manifest.json").read_text())
+    assert [r["id"] for r in m["rules"]] == ["drivable_area", "pedestrian_crossing"] and m["anchors"]["K"] == 4
+
+
+def _cli_fails(args: list[str], out: Path, *needles: str) -> None:
+    res = CliRunner().invoke(app, ["build", *args, "--out", str(out), "--raster", "test", "--workers", "0", "--quiet"])
+    assert res.exit_code != 0
+    text = res.output
+    assert "error:" in text and all(n in text for n in needles), text
+    assert "Traceback" not in text
+    assert not out.exists() or not any(out.iterdir()), "bad input must leave nothing behind"
+
+
+def test_bad_dataroot_and_version(mini_world, tmp_path):
+    _cli_fails(["--dataroot", str(tmp_path / "nope"), "--version", "v1.0-mini"], tmp_path / "o1", "does not exist")
+    _cli_fails(["--dataroot", str(mini_world), "--version", "v1.0-trainval"], tmp_path / "o2", "v1.0-trainval", "--version")
+    _cli_fails(["--dataroot", str(mini_world), "--version", "v2.0"], tmp_path / "o3", "unknown --version")
+
+
+def test_corrupt_map_json(mini_world, tmp_path):
+    world = tmp_path / "world"
+    shutil.copytree(mini_world, world)
+    victim = sorted((world / "maps" / "expansion").glob("*.json"))[0]
+    victim.write_text(victim.read_text()[:100])
+    _cli_fails(["--dataroot", str(world), "--version", "v1.0-mini"], tmp_path / "o", "corrupt map JSON", victim.name)
+
+
+def test_tampered_rule_is_refused(mini_world, tmp_path):
+    rules = tmp_path / "rules"
+    shutil.copytree(DEFAULT_RULES_DIR, rules)
+    py = rules / "drivable_area.py"
+    py.write_text(py.read_text() + "\nX = 1  # edited after approval\n")
+    _cli_fails(["--dataroot", str(mini_world), "--version", "v1.0-mini", "--rules-dir", str(rules)], tmp_path / "o", "drivable_area", "hash")
+
+
+def test_labels_do_not_depend_on_the_number_of_workers(mini_world, quick_build, tmp_path):
+    """A real 2-worker LocalCluster gives exactly the serial labels (and the same dataset id)."""
+    serial, _ = quick_build
+    dask = build(_cfg(mini_world, tmp_path / "dask", workers=2))
+    assert dask.dataset_id == serial.dataset_id
+    assert _labels(dask.dataset_dir) == _labels(serial.dataset_dir)
+    a = np.concatenate([np.load(p) for p in sorted((serial.dataset_dir / "rasters").glob("*.npy"))])
+    b = np.concatenate([np.load(p) for p in sorted((dask.dataset_dir / "rasters").glob("*.npy"))])
+    np.testing.assert_array_equal(a, b)
