@@ -1,0 +1,234 @@
+"""`shift-rules`: turn natural-language traffic rules into reviewed rule checks.
+
+    shift-rules generate "<rule>"    retrieve map-API knowledge, ask the local LLM (Ollama) for a
+                                     rule function, check it statically, try it in a sandbox on
+                                     real scenes, repair, and queue it for review
+    shift-rules review               review pending candidates (interactive), or
+    shift-rules review --list        / review <id> --approve / review <id> --reject --reason "..."
+    shift-rules index                build or inspect the retrieval index; --query to test it
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(
+    name="shift-rules",
+    help=(
+        "Author traffic-rule checks with a local LLM and a human in the loop. `generate` drafts a "
+        "rule function from a natural-language rule (RAG over the nuScenes map API + Ollama), "
+        "checks it statically, runs it in a sandbox on a few scenes and stores it as a pending "
+        "candidate; `review` shows candidates and approves them into rules/ (hash-pinned, with "
+        "provenance) or rejects them. Paths are relative to the workspace (--workspace, "
+        "$SHIFT_WORKSPACE, or the current directory)."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+WorkspaceOpt = typer.Option(None, "--workspace", "-w", help="Workspace root (default: $SHIFT_WORKSPACE or the current directory).")
+DatarootOpt = typer.Option(None, "--dataroot", help="nuScenes dataroot for the trial runs (default: data/worlds/mini, generated if missing).")
+VersionOpt = typer.Option("v1.0-mini", "--version", help="nuScenes table version of --dataroot (e.g. v1.0-trainval).")
+HostOpt = typer.Option(None, "--host", help="Ollama server (default: $OLLAMA_HOST, else 127.0.0.1:11434).")
+EmbedderOpt = typer.Option("auto", "--embedder", help="Retrieval embedder: auto (Ollama if it has the embed model, else MiniLM), ollama, minilm, hashing.")
+
+
+def _fail(console: Console, msg: str, code: int = 1) -> None:
+    console.print(f"[bold red]error:[/bold red] {msg}", highlight=False)
+    raise typer.Exit(code)
+
+
+@app.command()
+def generate(
+    rule: str = typer.Argument(..., help='The traffic rule in plain words, e.g. "Stop at red lights".'),
+    model: str = typer.Option("llama3.3", "--model", "-m", help="Ollama model that writes the code."),
+    max_attempts: int = typer.Option(3, "--max-attempts", min=1, max=10, help="Generation + repair rounds."),
+    dataroot: Path | None = DatarootOpt,
+    version: str = VersionOpt,
+    host: str | None = HostOpt,
+    timeout: float = typer.Option(600.0, "--timeout", min=1.0, help="Seconds to wait for the LLM per request."),
+    embedder: str = EmbedderOpt,
+    embed_model: str = typer.Option("nomic-embed-text", "--embed-model", help="Ollama embedding model (with --embedder ollama/auto)."),
+    temperature: float = typer.Option(0.2, "--temperature", min=0.0, max=2.0, help="Sampling temperature (low: conservative code)."),
+    seed: int = typer.Option(0, "--seed", help="Sampling seed sent to Ollama (repeatable drafts)."),
+    num_ctx: int = typer.Option(16384, "--num-ctx", min=2048, help="Context window requested from Ollama (the prompt with retrieved passages is ~6-10k tokens)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="Do not stream the LLM's reply."),
+    workspace: Path | None = WorkspaceOpt,
+) -> None:
+    """Draft a rule check with the LLM, check it, try it on real scenes, queue it for review."""
+    from pipeline.authoring.embedders import EmbedderUnavailable
+    from pipeline.authoring.generate import GenerateConfig, Progress
+    from pipeline.authoring.generate import generate as run_generate
+    from pipeline.authoring.llm import DEFAULT_OPTIONS, LLMConfig, LLMError
+    from pipeline.authoring.prompting import PromptError
+    from pipeline.authoring.trial import TrialWorldError
+    from pipeline.authoring.workspace import Workspace, WorldMissing
+
+    console = Console(highlight=False, soft_wrap=True)
+    err = Console(stderr=True, highlight=False, soft_wrap=True)
+    if not rule.strip():
+        _fail(err, "the rule text is empty", 2)
+    ws = Workspace.resolve(workspace)
+    root = ws.dataroot(dataroot)
+    cfg = GenerateConfig(
+        rule_text=rule.strip(), workspace=ws, dataroot=root, version=version,
+        llm=LLMConfig(model=model, host=host, timeout_s=timeout,
+                      options={**DEFAULT_OPTIONS, "temperature": temperature, "seed": seed,
+                               "num_ctx": num_ctx}),
+        max_attempts=max_attempts, embedder=embedder, embed_model=embed_model,
+        dataroot_is_default=dataroot is None,
+    )
+
+    def on_attempt(n, findings, trial):
+        console.print()
+        bad = [f for f in findings if f.severity == "error"]
+        if not bad:
+            console.print(f"[green]attempt {n}: passed the static check and the trial[/green]")
+        else:
+            console.print(f"[yellow]attempt {n}: {len(bad)} problem(s)[/yellow]")
+            for f in bad[:8]:
+                console.print(f"  - {f}", markup=False)
+
+    progress = Progress(
+        status=lambda m: console.print(f"[dim]> {m}[/dim]"),
+        token=None if quiet else (lambda t: console.print(t, end="", markup=False, highlight=False)),
+        attempt_done=on_attempt,
+    )
+    try:
+        cand = run_generate(cfg, progress)
+    except LLMError as e:
+        _fail(err, str(e))
+    except (EmbedderUnavailable, PromptError, WorldMissing, TrialWorldError, ValueError) as e:
+        _fail(err, str(e))
+    if cand.status == "pending":
+        console.print(f"candidate [bold]{cand.id}[/bold] is pending review: "
+                      f"`shift-rules review {cand.id}`")
+        console.print(cand.id, markup=False)
+        return
+    llm_errors = [h["error"] for h in cand.history if h.get("action") == "llm-error"]
+    if llm_errors:
+        _fail(err, f"{llm_errors[-1]} (the attempts so far are stored as candidate {cand.id})")
+    _fail(err, f"no attempt passed the checks after {len(cand.attempts)} attempt(s); the "
+               f"candidate is stored as failed ({cand.id}): edit and re-check it with "
+               f"`shift-rules review {cand.id}`, or try again with more --max-attempts")
+
+
+@app.command()
+def review(
+    candidate_id: str | None = typer.Argument(None, help="Candidate id (see --list)."),
+    list_: bool = typer.Option(False, "--list", help="Print the reviewable candidates, one per line: id, status, rule."),
+    all_: bool = typer.Option(False, "--all", help="With --list: every candidate, whatever its status."),
+    approve_: bool = typer.Option(False, "--approve", help="Approve <id> into rules/."),
+    reject_: bool = typer.Option(False, "--reject", help="Reject <id> (needs --reason)."),
+    reason: str | None = typer.Option(None, "--reason", help="Why the candidate is rejected."),
+    reviewer: str | None = typer.Option(None, "--reviewer", help="Who approves (default: $SHIFT_REVIEWER or the login name)."),
+    rule_id: str | None = typer.Option(None, "--rule-id", help="File name of the approved rule (default: from the rule text)."),
+    rule_set: str | None = typer.Option(None, "--rule-set", help="Rule set of the approved rule (default: generated)."),
+    replace: bool = typer.Option(False, "--replace", help="Allow approving over an existing rule file."),
+    recheck_: bool = typer.Option(False, "--recheck", help="Re-run the checks and the trial on candidate.py (after an edit)."),
+    dataroot: Path | None = typer.Option(None, "--dataroot", help="Trial world for --recheck (default: the one the candidate used)."),
+    version: str | None = typer.Option(None, "--version", help="Table version for --dataroot."),
+    workspace: Path | None = WorkspaceOpt,
+) -> None:
+    """Review candidates: interactive by default; --list, --approve, --reject for scripts."""
+    from pipeline.authoring.candidates import CandidateError, CandidateStore
+    from pipeline.authoring.review import (
+        REVIEWABLE,
+        ReviewError,
+        approve,
+        default_reviewer,
+        interactive,
+        recheck,
+        reject,
+        show,
+    )
+    from pipeline.authoring.trial import TrialWorldError
+    from pipeline.authoring.workspace import Workspace, WorldMissing
+
+    console = Console(highlight=False)  # wraps: code and tables fit the terminal
+    err = Console(stderr=True, highlight=False, soft_wrap=True)
+    ws = Workspace.resolve(workspace)
+    store = CandidateStore(ws.candidates_dir)
+    who = reviewer or default_reviewer()
+    if sum([list_, approve_, reject_, recheck_]) > 1:
+        _fail(err, "use one of --list, --approve, --reject, --recheck at a time", 2)
+    try:
+        if list_:
+            for c in store.list(None if all_ else REVIEWABLE):
+                typer.echo(f"{c.id}\t{c.status}\t{c.rule_text}")
+            return
+        if (approve_ or reject_ or recheck_) and not candidate_id:
+            _fail(err, "name the candidate: shift-rules review <id> --approve (ids: --list)", 2)
+        if approve_:
+            path = approve(store, ws, candidate_id, reviewer=who, rule_id=rule_id,
+                           rule_set=rule_set, replace=replace)
+            console.print(f"approved {candidate_id}: wrote {path} (and {path.with_suffix('.toml').name})")
+            return
+        if reject_:
+            reject(store, candidate_id, reviewer=who, reason=reason or "")
+            console.print(f"rejected {candidate_id}")
+            return
+        if recheck_:
+            c = recheck(store, ws, store.load(candidate_id), by=who, dataroot=
+                        ws.dataroot(dataroot) if dataroot else None, version=version)
+            show(console, store, c)
+            if c.status != "pending":
+                raise typer.Exit(1)
+            return
+        if candidate_id:
+            c = store.load(candidate_id)
+            if sys.stdin.isatty() and c.status in REVIEWABLE:
+                interactive(console, store, ws, only=candidate_id)
+            else:
+                show(console, store, c)
+            return
+        if not sys.stdin.isatty():
+            _fail(err, "interactive review needs a terminal; use --list, "
+                       "<id> --approve or <id> --reject --reason \"...\"", 2)
+        interactive(console, store, ws)
+    except (ReviewError, CandidateError, WorldMissing, TrialWorldError) as e:
+        _fail(err, str(e))
+
+
+@app.command()
+def index(
+    query: str | None = typer.Option(None, "--query", help="Show the passages retrieved for this text."),
+    k: int = typer.Option(8, "--k", min=1, max=50),
+    embedder: str = EmbedderOpt,
+    host: str | None = HostOpt,
+    embed_model: str = typer.Option("nomic-embed-text", "--embed-model"),
+    dataroot: Path | None = DatarootOpt,
+    workspace: Path | None = WorkspaceOpt,
+) -> None:
+    """Build (or reuse) the retrieval index and print what it holds; --query to test retrieval."""
+    from pipeline.authoring.embedders import EmbedderUnavailable
+    from pipeline.authoring.generate import build_index
+    from pipeline.authoring.index import retrieve
+    from pipeline.authoring.workspace import Workspace
+
+    console = Console(highlight=False, soft_wrap=True)
+    ws = Workspace.resolve(workspace)
+    root = ws.dataroot(dataroot)
+    try:
+        idx, corpus = build_index(ws, embedder, host, embed_model, root if root.is_dir() else None)
+    except EmbedderUnavailable as e:
+        _fail(Console(stderr=True), str(e))
+    md = idx.metadata
+    console.print(f"index {ws.index_dir}: {len(corpus)} passages, embedder {md.get('embedder')}, "
+                  f"corpus sha256 {md.get('corpus_sha256', '')[:12]}, "
+                  f"{'rebuilt' if idx.rebuilt else 'up to date'}")
+    for s in corpus.skipped:
+        console.print(f"  skipped: {s}", markup=False)
+    if query:
+        for h in retrieve(idx, query, k_knowledge=k):
+            console.print(f"{h.distance:.3f}  {h.passage.id}  layers={list(h.passage.layers)}",
+                          markup=False)
+
+
+if __name__ == "__main__":
+    app()
