@@ -5,7 +5,7 @@ Shapes: B batch, K anchors (classes), T = 12 future steps, H x W raster, S state
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 
 import torch
 
@@ -22,6 +22,8 @@ class Batch:
         rule_labels: [B, R, K] bool compliance per selected rule (R may be 0), order = `rule_names`.
         sample_idx: [B] int64 row of samples.parquet.
         city_is_boston: [B] bool.
+        rule_mask: [B, R] bool, True where the (sample, rule) label exists (a rule that raised
+            during labelling leaves no label; ``rule_labels`` is all-True there); None = all.
     """
 
     image: torch.Tensor
@@ -31,9 +33,13 @@ class Batch:
     rule_labels: torch.Tensor
     sample_idx: torch.Tensor
     city_is_boston: torch.Tensor
+    rule_mask: torch.Tensor | None = None
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> Batch:
-        return Batch(**{f.name: getattr(self, f.name).to(device, non_blocking=non_blocking) for f in fields(self)})
+        def move(t: torch.Tensor | None) -> torch.Tensor | None:
+            return None if t is None else t.to(device, non_blocking=non_blocking)
+
+        return Batch(**{f.name: move(getattr(self, f.name)) for f in fields(self)})
 
     def __len__(self) -> int:
         return int(self.image.shape[0])
@@ -49,9 +55,16 @@ class ModelOutput:
         probs: [B, K] predictive class probabilities.
         epistemic: [B] epistemic uncertainty (definition per head, see its docstring), or zeros.
         aleatoric: [B] aleatoric uncertainty, or zeros.
+        details: optional named per-sample extras ([B] each unless stated), e.g.
+            ``gp_variance``, ``mutual_information``, ``expected_entropy``,
+            ``predictive_entropy`` (see each head's docstring). Never needed by a loss.
+
+    For ``task="multilabel"`` ``probs`` are independent per-anchor Bernoulli probabilities
+    (rows do not sum to one) and ``sigmoid(logits) == probs``.
     """
 
     logits: torch.Tensor
     probs: torch.Tensor
     epistemic: torch.Tensor
     aleatoric: torch.Tensor
+    details: dict[str, torch.Tensor] = field(default_factory=dict)

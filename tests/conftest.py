@@ -10,4 +10,5 @@ os.environ.setdefault("ANONYMIZED_TELEMETRY", "False")
 pytest_plugins = [
     "tests.fixtures.worlds",
     "tests.fixtures.artifacts",
+    "tests.fixtures.tiny_artifacts",
 ]

@@ -1,0 +1,359 @@
+"""A torch dataset over one ``shift-label build`` directory (ARTIFACTS.md), yielding :class:`Batch`.
+
+    from model.data import ArtifactDataset, make_loader
+    ds = ArtifactDataset("data/artifacts/ds-1234abcd", role="train", rules="unified")
+    loader = make_loader(ds, batch_size=16, shuffle=True, num_workers=2, seed=0)
+    for batch in loader:            # model.api.Batch
+        ...
+    ds.anchors                      # [K, 12, 2] float32 tensor
+
+What is read, and how:
+* ``manifest.json`` first: missing -> the build is incomplete (it is written last); another
+  ``schema_version`` -> :class:`ArtifactSchemaError` naming both versions and the fix.
+* ``samples.parquet`` with pyarrow (only the needed columns), filtered by ``role``, ``city``
+  (a city ``boston``/``singapore`` or a map location name) and a seeded ``fraction`` subset.
+* rule labels with ``pyarrow.dataset`` over the hive partitions ``split=/rule=``, filtered by
+  split and rule before reading, and densified once into ``[N, R, K]`` bool (vectorised).
+  A (sample, rule) without a label row (its rule raised during labelling) is handled by
+  ``missing_labels``: ``"mask"`` (default: the label is all-True and ``Batch.rule_mask`` is
+  False there), ``"drop"`` (the sample is left out) or ``"error"``.
+* rasters with ``np.load(mmap_mode="r")``, opened lazily in each worker process; a batch is
+  gathered with one fancy index per raster shard (``__getitems__``), never per sample.
+
+Images are ``uint8 / 255`` in ``[0, 1]`` (the reference feeds 0..255; see ``model.api.Batch``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.dataset as pads
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from model.api import Batch
+from model.data.schema import (
+    ANCHORS_NAME,
+    ARTIFACT_SCHEMA_VERSION,
+    FUTURE_STEPS,
+    LABELS_DIR,
+    MANIFEST_NAME,
+    RASTERS_DIR,
+    REQUIRED_SAMPLE_COLUMNS,
+    ROLES,
+    RULE_SETS,
+    SAMPLES_NAME,
+    STATE_COLUMNS,
+)
+
+__all__ = ["ArtifactDataset", "ArtifactError", "ArtifactSchemaError", "make_loader", "read_manifest", "resolve_rules"]
+
+_FIX = "re-run `shift-label build`"
+
+
+class ArtifactError(RuntimeError):
+    """An artifact directory that cannot be read (the message names the file and the fix)."""
+
+
+class ArtifactSchemaError(ArtifactError):
+    """The directory was written with another artifact schema version."""
+
+
+def read_manifest(root: str | Path) -> dict[str, Any]:
+    """Load and check ``<root>/manifest.json`` (presence, JSON, schema version)."""
+    root = Path(root)
+    path = root / MANIFEST_NAME
+    if not root.is_dir():
+        raise ArtifactError(f"artifact directory {root} does not exist: pass the dataset directory "
+                            f"(<out>/ds-...) that `shift-label build` printed")
+    if not path.is_file():
+        found = sorted(p.parent.name for p in root.glob(f"ds-*/{MANIFEST_NAME}"))
+        hint = f" (did you mean one of: {', '.join(found)}?)" if found else ""
+        raise ArtifactError(f"no {MANIFEST_NAME} in {root}{hint}: the manifest is written last, so this build is "
+                            f"missing or incomplete; {_FIX} (it resumes)")
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ArtifactError(f"{path} is not valid JSON ({e}); {_FIX}") from None
+    version = manifest.get("schema_version")
+    if version != ARTIFACT_SCHEMA_VERSION:
+        raise ArtifactSchemaError(
+            f"{path} has artifact schema_version {version!r}, but this model package reads version "
+            f"{ARTIFACT_SCHEMA_VERSION}: {_FIX} with this toolkit version (or install the shift-toolkit "
+            f"release that wrote it)")
+    return manifest
+
+
+def resolve_rules(spec: str | Sequence[str] | None, manifest: dict[str, Any]) -> list[str]:
+    """Rule ids for ``spec``: None -> []; a rule-set name ("unified" = every rule in the build,
+    "stop", "drivability", or any set in the manifest) or rule id; or a list of those."""
+    if spec is None:
+        return []
+    available = [r["id"] for r in manifest.get("rules", [])]
+    sets: dict[str, list[str]] = {k: list(v) for k, v in RULE_SETS.items()}
+    sets.update({k: list(v) for k, v in manifest.get("rule_sets", {}).items()})
+    sets["unified"] = list(available)
+    items = [spec] if isinstance(spec, str) else list(spec)
+    out: list[str] = []
+    for item in items:
+        ids = sets.get(item, [item])
+        for rid in ids:
+            if rid not in available:
+                raise ArtifactError(f"rule {rid!r} (from {item!r}) is not in this build; available rules: "
+                                    f"{', '.join(available) or 'none'}; rule sets: {', '.join(sorted(sets))}")
+            if rid not in out:
+                out.append(rid)
+    return out
+
+
+def _read_parquet(path: Path, columns: Sequence[str] | None = None) -> pa.Table:
+    if not path.is_file():
+        raise ArtifactError(f"{path} is missing; {_FIX}")
+    try:
+        schema = pq.read_schema(path)
+        if columns is not None:
+            missing = [c for c in columns if c not in schema.names]
+            if missing:
+                raise ArtifactError(f"{path} lacks columns {missing} of schema {ARTIFACT_SCHEMA_VERSION}; {_FIX}")
+        return pq.read_table(path, columns=list(columns) if columns is not None else None)
+    except (pa.ArrowInvalid, OSError) as e:
+        raise ArtifactError(f"{path} is not a readable Parquet file ({e}); {_FIX}") from None
+
+
+def _identity(x):
+    return x
+
+
+class ArtifactDataset(Dataset):
+    """Samples of one role of an artifact directory. See the module docstring.
+
+    Args:
+        root: the dataset directory (holding ``manifest.json``).
+        role: ``"train"``, ``"val"`` or ``"test"``.
+        rules: rule ids / rule-set names whose labels go into ``Batch.rule_labels`` (order kept
+            in ``rule_names``); None for none (R = 0).
+        city: keep only ``boston``/``singapore`` (or one map location); None keeps all.
+        fraction: seeded random subset of this share of the samples (low-data runs).
+        seed: seed of that subset.
+        missing_labels: ``"mask"`` | ``"drop"`` | ``"error"`` (see the module docstring).
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        role: str = "train",
+        rules: str | Sequence[str] | None = None,
+        city: str | None = None,
+        fraction: float = 1.0,
+        seed: int = 0,
+        missing_labels: str = "mask",
+    ):
+        if role not in ROLES:
+            raise ValueError(f"role must be one of {ROLES}, got {role!r}")
+        if not 0.0 < fraction <= 1.0:
+            raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+        if missing_labels not in ("mask", "drop", "error"):
+            raise ValueError(f"missing_labels must be 'mask', 'drop' or 'error', got {missing_labels!r}")
+        self.root = Path(root)
+        self.manifest = read_manifest(self.root)
+        self.role, self.city, self.fraction, self.seed = role, city, float(fraction), int(seed)
+        self.rule_names = resolve_rules(rules, self.manifest)
+
+        self.anchors = self._read_anchors()
+        self.num_classes = int(self.anchors.shape[0])
+
+        table = _read_parquet(self.root / SAMPLES_NAME, REQUIRED_SAMPLE_COLUMNS)
+        mask = pc.equal(table["role"], role)
+        if city is not None:
+            mask = pc.and_(mask, pc.or_(pc.equal(table["city"], city), pc.equal(table["location"], city)))
+        table = table.filter(mask)
+        if table.num_rows == 0:
+            raise ArtifactError(f"no {role!r} samples{f' in {city!r}' if city else ''} in {self.root / SAMPLES_NAME}")
+        order = np.argsort(table["sample_idx"].to_numpy(), kind="stable")
+        table = table.take(pa.array(order))
+        if fraction < 1.0:
+            n = max(1, int(round(fraction * table.num_rows)))
+            keep = np.sort(np.random.default_rng(seed).choice(table.num_rows, size=n, replace=False))
+            table = table.take(pa.array(keep))
+
+        labels, have = self._read_labels(table)
+        if self.rule_names and not have.all():
+            if missing_labels == "error":
+                bad = table["sample_idx"].to_numpy()[~have.all(1)][:5]
+                raise ArtifactError(f"samples {bad.tolist()} have no label for some of {self.rule_names} "
+                                    f"(their rule raised; see failures.parquet)")
+            if missing_labels == "drop":
+                keep_rows = np.flatnonzero(have.all(1))
+                table, labels, have = table.take(pa.array(keep_rows)), labels[keep_rows], have[keep_rows]
+        self.samples = table
+        self.rule_labels, self.rule_mask = labels, have
+        self._load_columns(table)
+        self._mmaps: dict[int, np.ndarray] = {}
+
+    # --- reading ---------------------------------------------------------------------------
+    def _read_anchors(self) -> torch.Tensor:
+        path = self.root / ANCHORS_NAME
+        if not path.is_file():
+            raise ArtifactError(f"{path} is missing; {_FIX}")
+        try:
+            arr = np.load(path)
+        except (ValueError, OSError) as e:
+            raise ArtifactError(f"{path} is not a readable .npy file ({e}); {_FIX}") from None
+        if arr.ndim != 3 or arr.shape[1:] != (FUTURE_STEPS, 2):
+            raise ArtifactError(f"{path} has shape {arr.shape}, expected [K, {FUTURE_STEPS}, 2]; {_FIX}")
+        want = self.manifest.get("anchors", {}).get("sha256")
+        if want:
+            # the pipeline hashes the float32 C-order array bytes; the file bytes are accepted too
+            have = {hashlib.sha256(np.ascontiguousarray(arr, dtype=np.float32).tobytes()).hexdigest(),
+                    hashlib.sha256(path.read_bytes()).hexdigest()}
+            if want not in have:
+                raise ArtifactError(f"{path} does not match the sha256 in {MANIFEST_NAME}: the anchors were "
+                                    f"replaced after the build; {_FIX}")
+        return torch.from_numpy(np.ascontiguousarray(arr, dtype=np.float32))
+
+    def _read_labels(self, table: pa.Table) -> tuple[np.ndarray, np.ndarray]:
+        n, r, k = table.num_rows, len(self.rule_names), self.num_classes
+        labels = np.ones((n, r, k), dtype=bool)
+        have = np.zeros((n, r), dtype=bool)
+        if r == 0:
+            return labels, have
+        ldir = self.root / LABELS_DIR
+        if not ldir.is_dir():
+            raise ArtifactError(f"{ldir} is missing; {_FIX}")
+        idx = table["sample_idx"].to_numpy().astype(np.int64)
+        pos = np.full(int(idx.max()) + 1, -1, dtype=np.int64)
+        pos[idx] = np.arange(n)
+        splits = sorted(set(table["split"].to_pylist()))
+        part = pads.partitioning(pa.schema([("split", pa.string()), ("rule", pa.string())]), flavor="hive")
+        try:
+            dset = pads.dataset(ldir, format="parquet", partitioning=part)
+            filt = pc.field("split").isin(splits) & pc.field("rule").isin(self.rule_names)
+            lt = dset.to_table(columns=["sample_idx", "rule", "compliant"], filter=filt)
+        except (pa.ArrowInvalid, OSError) as e:
+            raise ArtifactError(f"rule labels under {ldir} cannot be read ({e}); {_FIX}") from None
+        sidx = lt["sample_idx"].to_numpy().astype(np.int64)
+        lens = pc.list_value_length(lt["compliant"]).to_numpy(zero_copy_only=False)
+        if len(lens) and (lens != k).any():
+            raise ArtifactError(f"label rows under {ldir} have {sorted(set(lens.tolist()))} anchors, anchors.npy has {k}; {_FIX}")
+        flat = pc.list_flatten(lt["compliant"]).to_numpy(zero_copy_only=False).astype(bool).reshape(-1, k)
+        rule_col = lt["rule"].to_numpy(zero_copy_only=False)
+        in_range = sidx < len(pos)
+        row = np.where(in_range, pos[np.minimum(sidx, len(pos) - 1)], -1)
+        for j, rid in enumerate(self.rule_names):
+            sel = (rule_col == rid) & (row >= 0)
+            rows = row[sel]
+            if len(np.unique(rows)) != len(rows):
+                raise ArtifactError(f"duplicate label rows for rule {rid!r} under {ldir}; {_FIX}")
+            labels[rows, j] = flat[sel]
+            have[rows, j] = True
+        return labels, have
+
+    def _load_columns(self, table: pa.Table) -> None:
+        self.sample_idx = table["sample_idx"].to_numpy().astype(np.int64)
+        self.state = np.nan_to_num(np.stack([table[c].to_numpy(zero_copy_only=False) for c in STATE_COLUMNS], 1)
+                                   .astype(np.float32))
+        fut = pc.list_flatten(table["future"]).to_numpy(zero_copy_only=False).astype(np.float32)
+        self.future = fut.reshape(table.num_rows, FUTURE_STEPS, 2)
+        self.gt_class = table["gt_class"].to_numpy().astype(np.int64)
+        if self.gt_class.min() < 0 or self.gt_class.max() >= self.num_classes:
+            raise ArtifactError(f"gt_class outside [0, {self.num_classes}) in {self.root / SAMPLES_NAME}; {_FIX}")
+        self.city_is_boston = pc.equal(table["city"], "boston").to_numpy(zero_copy_only=False).astype(bool)
+        files = table["raster_file"].to_numpy(zero_copy_only=False)
+        self.raster_files, self.raster_file_id = np.unique(files, return_inverse=True)
+        self.raster_row = table["raster_row"].to_numpy().astype(np.int64)
+        for f in self.raster_files:
+            if not (self.root / RASTERS_DIR / f).is_file():
+                raise ArtifactError(f"raster shard {self.root / RASTERS_DIR / f} is missing; {_FIX}")
+
+    def _raster(self, file_id: int) -> np.ndarray:
+        arr = self._mmaps.get(file_id)
+        if arr is None:
+            path = self.root / RASTERS_DIR / self.raster_files[file_id]
+            try:
+                arr = np.load(path, mmap_mode="r")
+            except (ValueError, OSError) as e:
+                raise ArtifactError(f"raster shard {path} is not a readable .npy file ({e}); {_FIX}") from None
+            if arr.ndim != 4 or arr.shape[-1] != 3 or arr.dtype != np.uint8:
+                raise ArtifactError(f"raster shard {path} is {arr.dtype} {arr.shape}, expected uint8 [n, H, W, 3]; {_FIX}")
+            self._mmaps[file_id] = arr
+        return arr
+
+    # --- torch Dataset protocol ------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.sample_idx)
+
+    def __getitems__(self, indices: Sequence[int]) -> Batch:
+        """A whole batch at once: one fancy index per raster shard."""
+        ix = np.asarray(indices, dtype=np.int64)
+        fid = self.raster_file_id[ix]
+        rows = self.raster_row[ix]
+        first = self._raster(int(fid[0]))
+        images = np.empty((len(ix), *first.shape[1:]), dtype=np.uint8)
+        for f in np.unique(fid):
+            sel = np.flatnonzero(fid == f)
+            shard = self._raster(int(f))
+            r = rows[sel]
+            if r.max() >= shard.shape[0]:
+                raise ArtifactError(f"raster_row {int(r.max())} beyond shard {self.raster_files[f]} ({shard.shape[0]} rows); {_FIX}")
+            images[sel] = shard[r]
+        image = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0).contiguous()
+        return Batch(
+            image=image,
+            state=torch.from_numpy(self.state[ix]),
+            future=torch.from_numpy(self.future[ix]),
+            gt_class=torch.from_numpy(self.gt_class[ix]),
+            rule_labels=torch.from_numpy(self.rule_labels[ix]),
+            sample_idx=torch.from_numpy(self.sample_idx[ix]),
+            city_is_boston=torch.from_numpy(self.city_is_boston[ix]),
+            rule_mask=torch.from_numpy(self.rule_mask[ix]),
+        )
+
+    def __getitem__(self, i: int) -> Batch:
+        return self.__getitems__([i])
+
+    def __getstate__(self) -> dict[str, Any]:  # worker processes open their own memory maps
+        state = self.__dict__.copy()
+        state["_mmaps"] = {}
+        return state
+
+    # --- identity --------------------------------------------------------------------------
+    @property
+    def data_hash(self) -> str:
+        """sha256 over what selects these samples and labels (dataset id, role, rules, filters,
+        the selected sample indices); priors record it."""
+        h = hashlib.sha256()
+        h.update(json.dumps({"dataset_id": self.manifest.get("dataset_id"), "role": self.role, "rules": self.rule_names,
+                             "city": self.city, "fraction": self.fraction, "seed": self.seed}, sort_keys=True).encode())
+        h.update(self.sample_idx.tobytes())
+        return h.hexdigest()
+
+
+def make_loader(
+    dataset: ArtifactDataset,
+    batch_size: int,
+    shuffle: bool = False,
+    num_workers: int = 0,
+    seed: int = 0,
+    drop_last: bool = False,
+    pin_memory: bool = False,
+) -> DataLoader:
+    """A DataLoader yielding :class:`Batch` (batched reads; the order depends only on ``seed``)."""
+    return DataLoader(
+        dataset,
+        batch_size=batch_size,
+        shuffle=shuffle,
+        num_workers=num_workers,
+        collate_fn=_identity,
+        generator=torch.Generator().manual_seed(seed),
+        drop_last=drop_last,
+        pin_memory=pin_memory,
+        persistent_workers=num_workers > 0,
+    )

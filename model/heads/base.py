@@ -1,0 +1,86 @@
+"""The one interface every output head implements, and the head registry.
+
+A head maps the trunk feature ``h [B, m]`` to a :class:`model.api.ModelOutput` for one of two
+tasks:
+
+* ``task="multiclass"``: one categorical distribution over the K anchors (stage 2; the loss is
+  ``model.losses.anchor_nll``); ``softmax(logits) == probs``.
+* ``task="multilabel"``: K independent Bernoulli probabilities "anchor k complies with the
+  rule(s)" (stage 1; the loss is ``model.losses.rule_bce``); ``sigmoid(logits) == probs``.
+
+GP heads keep a Laplace precision matrix. ``reset_precision()`` (call at the start of every
+epoch) and ``update_precision(h, probs)`` are no-ops for heads without one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal
+
+import torch
+from torch import nn
+
+from model.api import ModelOutput
+
+Task = Literal["multiclass", "multilabel"]
+TASKS: tuple[str, ...] = ("multiclass", "multilabel")
+
+__all__ = ["Head", "Task", "TASKS", "HEADS", "register_head", "build_head", "check_task", "entropy", "binary_entropy"]
+
+
+def check_task(task: str) -> None:
+    if task not in TASKS:
+        raise ValueError(f"task must be one of {TASKS}, got {task!r}")
+
+
+def entropy(log_p: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """Shannon entropy (nats) from log-probabilities, ``-sum p log p`` along ``dim``."""
+    return -(log_p.exp() * log_p).sum(dim)
+
+
+def binary_entropy(log_q: torch.Tensor, log_1mq: torch.Tensor) -> torch.Tensor:
+    """Elementwise Bernoulli entropy (nats) from ``log q`` and ``log(1-q)``."""
+    return -(log_q.exp() * log_q + log_1mq.exp() * log_1mq)
+
+
+class Head(nn.Module):
+    """Base class. Subclasses implement ``forward(h [B, in_dim], task) -> ModelOutput``."""
+
+    in_dim: int
+    num_classes: int
+
+    def forward(self, h: torch.Tensor, task: Task = "multiclass") -> ModelOutput:  # pragma: no cover
+        raise NotImplementedError
+
+    def reset_precision(self) -> None:
+        """Start a new precision accumulation (no-op without a GP layer)."""
+
+    def update_precision(self, h: torch.Tensor, probs: torch.Tensor | None = None, task: Task = "multiclass") -> None:
+        """Add a batch to the Laplace precision (no-op without a GP layer)."""
+
+    @property
+    def gp(self):  # -> RandomFeatureGP | None
+        return None
+
+
+HEADS: dict[str, type[Head]] = {}
+
+
+def register_head(name: str) -> Callable[[type[Head]], type[Head]]:
+    def deco(cls: type[Head]) -> type[Head]:
+        if name in HEADS:
+            raise ValueError(f"head {name!r} is already registered")
+        HEADS[name] = cls
+        cls.registry_name = name
+        return cls
+
+    return deco
+
+
+def build_head(name: str, in_dim: int, num_classes: int, **kwargs) -> Head:
+    """Build the registered head ``name`` for features of size ``in_dim`` and K = ``num_classes``."""
+    try:
+        cls = HEADS[name]
+    except KeyError:
+        raise KeyError(f"unknown head {name!r}; registered: {', '.join(sorted(HEADS))}") from None
+    return cls(in_dim=in_dim, num_classes=num_classes, **kwargs)

@@ -1,0 +1,33 @@
+"""CoverNet baseline head: one linear layer to K anchor logits (no ReLU on the logits).
+
+* multiclass: ``probs = softmax(logits)``; ``epistemic = 0`` (a deterministic network has no
+  parameter uncertainty); ``aleatoric = H[p]`` (predictive entropy, nats).
+* multilabel: ``probs = sigmoid(logits)`` per anchor; ``aleatoric`` = mean Bernoulli entropy.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from model.api import ModelOutput
+from model.heads.base import Head, Task, binary_entropy, check_task, entropy, register_head
+
+
+@register_head("softmax")
+class SoftmaxHead(Head):
+    def __init__(self, in_dim: int, num_classes: int, bias: bool = True):
+        super().__init__()
+        self.in_dim, self.num_classes = in_dim, num_classes
+        self.linear = nn.Linear(in_dim, num_classes, bias=bias)
+
+    def forward(self, h: torch.Tensor, task: Task = "multiclass") -> ModelOutput:
+        check_task(task)
+        logits = self.linear(h)
+        zeros = logits.new_zeros(logits.shape[0])
+        if task == "multiclass":
+            log_p = F.log_softmax(logits, -1)
+            return ModelOutput(logits, log_p.exp(), zeros, entropy(log_p), {"predictive_entropy": entropy(log_p)})
+        log_q, log_1mq = F.logsigmoid(logits), F.logsigmoid(-logits)
+        return ModelOutput(logits, log_q.exp(), zeros, binary_entropy(log_q, log_1mq).mean(-1))
