@@ -50,9 +50,9 @@ def main() -> None:
     else:
         run("shift-label", "world", "--preset", PRESET, "--out", str(WORLD), "--force")
 
-    from pipeline.summary import render, summarize
+    from pipeline.world.summary import format_summary, summarize_world
 
-    console.print(render(summarize(WORLD, VERSION)))
+    print(format_summary(summarize_world(WORLD, VERSION)))
 
     dataset = run("shift-label", "build", "--dataroot", str(WORLD), "--version", VERSION,
                   "--out", "data/artifacts", "--raster", "cpu", capture=True).strip().splitlines()[-1]

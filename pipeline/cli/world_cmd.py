@@ -1,7 +1,52 @@
-"""`shift-label world` (owned by the world generator)."""
+"""`shift-label world`: generate the embedded nuScenes-format world."""
+
+from __future__ import annotations
+
+from pathlib import Path
 
 import typer
+
+PRESET_HELP = "mini (the 10 v1.0-mini scenes, seconds), small (~100 trainval scenes), full (all 850 trainval scenes)."
+
+
+def world(
+    preset: str = typer.Option("mini", "--preset", "-p", help=PRESET_HELP),
+    out: Path = typer.Option(
+        None,
+        "--out",
+        "-o",
+        help="Directory to write the dataroot into (created; must be empty unless --force).",
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the traffic simulation (maps are fixed)."),
+    force: bool = typer.Option(
+        False,
+        "--force",
+        help="Replace a non-empty --out (atomically, after the new world is complete).",
+    ),
+    workers: int = typer.Option(
+        0, "--workers", help="Worker processes (0 = one per CPU). Output does not depend on it."
+    ),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Generate the synthetic world in nuScenes v1.0 + map-expansion 1.3 format.
+
+    Boston drives on the right over a grid with signalised and stop-sign junctions; the three Singapore maps drive on the left with curved roads, T-junctions, a yield merge, a roundabout and a five-leg junction. Traffic obeys hidden signal phases, stop signs, yields and pedestrians, except a small recorded fraction of violations (DIR/shift_world/violations.json). The result loads with NuScenes, NuScenesMap, PredictHelper and get_prediction_challenge_split unmodified; the write is atomic (a hidden sibling directory renamed at the end).
+    """
+    from pipeline.world.generate import WorldError, generate_world
+
+    try:
+        s = generate_world(
+            out, preset=preset, seed=seed, force=force, workers=workers or None, progress=not quiet
+        )
+    except WorldError as e:
+        typer.echo(f"error: {e}", err=True)
+        raise typer.Exit(2) from None
+    typer.echo(
+        f"wrote {s.out}: {s.version}, {s.scenes} scenes, {s.samples} samples, {s.annotations} annotations, "
+        f"{s.prediction_tokens} prediction tokens, {s.violations} violations recorded, {s.seconds:.1f} s"
+    )
 
 
 def register(app: typer.Typer) -> None:
     """Attach the `world` command to the shift-label app."""
+    app.command("world")(world)

@@ -1,0 +1,359 @@
+"""Generate a world: maps, parallel scene simulation, streamed table writing, atomic publish."""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import json
+import multiprocessing as mp
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, replace
+from functools import cache
+from pathlib import Path
+
+from pipeline.world import GENERATOR_VERSION, SIDE_DIR
+from pipeline.world.cities import LOCATIONS, build_map
+from pipeline.world.presets import PRESETS, Preset, get_preset
+from pipeline.world.tables import MAP_HASHES, global_tables, scene_tables, tok
+from pipeline.world.traffic import SimConfig, simulate_scene
+
+SCENE_TABLES = (
+    "log",
+    "scene",
+    "sample",
+    "sample_data",
+    "ego_pose",
+    "calibrated_sensor",
+    "instance",
+    "sample_annotation",
+)
+MANDATORY_TABLES = (
+    "category",
+    "attribute",
+    "visibility",
+    "instance",
+    "sensor",
+    "calibrated_sensor",
+    "ego_pose",
+    "log",
+    "scene",
+    "sample",
+    "sample_data",
+    "sample_annotation",
+    "map",
+)
+PRIOR_PX_PER_M = 10  # the devkit's MapMask assumes 0.1 m per pixel
+PRIOR_EXTENT_M = 400
+
+
+class WorldError(Exception):
+    """Bad input to the generator (one line, says what is wrong and how to fix it)."""
+
+
+@dataclass
+class WorldSummary:
+    out: str
+    preset: str
+    version: str
+    seed: int
+    scenes: int
+    samples: int
+    annotations: int
+    prediction_tokens: int
+    violations: int
+    seconds: float
+
+
+def scene_seed(seed: int, name: str) -> int:
+    return int(hashlib.sha256(f"{seed}/{name}".encode()).hexdigest()[:8], 16)
+
+
+def sim_config(preset: Preset, seed: int, name: str) -> SimConfig:
+    cfg = SimConfig(seed=scene_seed(seed, name), annot_radius_m=preset.annot_radius_m)
+    for k, v in preset.sim.items():
+        setattr(cfg, k, v)
+    return cfg
+
+
+def config_hash(preset: Preset, seed: int) -> str:
+    payload = {
+        "generator": GENERATOR_VERSION,
+        "preset": preset.name,
+        "seed": seed,
+        "version": preset.version,
+        "scenes": [asdict(s) for s in preset.scenes],
+        "pred_stride": preset.pred_stride,
+        "annot_radius_m": preset.annot_radius_m,
+        "sim": asdict(SimConfig()) | preset.sim,
+    }
+    return hashlib.sha256(json.dumps(payload, sort_keys=True, default=str).encode()).hexdigest()
+
+
+# ---- one scene (runs in a worker) --------------------------------------------------------------
+_JOB: dict = {}
+
+
+def _scene_job(idx: int) -> tuple[int, dict[str, str], dict, list, dict, dict]:
+    preset, seed = _JOB["preset"], _JOB["seed"]
+    spec = preset.scenes[idx]
+    sim = simulate_scene(build_map(spec.location), sim_config(preset, seed, spec.name))
+    rec = scene_tables(spec, idx, sim, preset, seed)
+    frags = {
+        k: ",\n".join(json.dumps(r, separators=(",", ":")) for r in rec["tables"][k])
+        for k in SCENE_TABLES
+    }
+    return idx, frags, rec["prediction"], rec["violations"], rec["signal_phases"], rec["stats"]
+
+
+def _results(n: int, workers: int) -> Iterator[tuple]:
+    if workers <= 1 or n <= 1:
+        for i in range(n):
+            yield _scene_job(i)
+        return
+    ctx = mp.get_context("fork")  # workers inherit the built maps and the job description
+    with ctx.Pool(workers) as pool:
+        yield from pool.imap(_scene_job, range(n), chunksize=1)
+
+
+# ---- validation and atomic output --------------------------------------------------------------
+def check_target(out: Path | None, preset: str, force: bool) -> Path:
+    if out is None or str(out).strip() == "":
+        raise WorldError(
+            "--out is required: the directory to write the world into (e.g. --out data/worlds/mini)"
+        )
+    if preset not in PRESETS:
+        raise WorldError(f"unknown preset {preset!r}: choose one of {', '.join(PRESETS)}")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise WorldError(f"--out {out} is a file, not a directory: pass a directory path")
+    if out.is_dir() and any(out.iterdir()) and not force:
+        raise WorldError(
+            f"--out {out} exists and is not empty: pass --force to replace it, or choose another directory"
+        )
+    parent = out.resolve().parent
+    if parent.exists() and not parent.is_dir():
+        raise WorldError(f"--out {out}: parent {parent} is not a directory")
+    with contextlib.suppress(FileExistsError):
+        parent.mkdir(parents=True, exist_ok=True)
+    if not os.access(parent, os.W_OK):
+        raise WorldError(f"--out {out}: cannot write into {parent} (permission denied)")
+    return out
+
+
+def _write_json(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as fh:
+        json.dump(obj, fh, separators=(",", ":"))
+
+
+@cache
+def _prior_png(location: str) -> bytes:
+    """The semantic-prior PNG of a map (drivable area and walkways = 255), cached per process."""
+    import io
+
+    from PIL import Image, ImageDraw
+
+    wm = build_map(location)
+    size = PRIOR_EXTENT_M * PRIOR_PX_PER_M
+    img = Image.new("L", (size, size), 0)
+    draw = ImageDraw.Draw(img)
+    # MapMask's transform: column = x / 0.1, row = height - y / 0.1 (row 0 is the top).
+    nodes = {
+        n["token"]: (n["x"] * PRIOR_PX_PER_M, size - n["y"] * PRIOR_PX_PER_M)
+        for n in wm.expansion["node"]
+    }
+    polys = {p["token"]: p for p in wm.expansion["polygon"]}
+    toks = list(wm.expansion["drivable_area"][0]["polygon_tokens"]) + [
+        w["polygon_token"] for w in wm.expansion["walkway"]
+    ]
+    for t in toks:
+        p = polys[t]
+        draw.polygon([nodes[n] for n in p["exterior_node_tokens"]], fill=255)
+        for h in p["holes"]:
+            draw.polygon([nodes[n] for n in h["node_tokens"]], fill=0)
+    buf = io.BytesIO()
+    img.save(buf, format="PNG", compress_level=1)
+    return buf.getvalue()
+
+
+@cache
+def _expansion_json(location: str) -> bytes:
+    return json.dumps(build_map(location).expansion, separators=(",", ":")).encode()
+
+
+def write_world(tmp: Path, preset: Preset, seed: int, workers: int, progress: bool) -> WorldSummary:
+    t_start = time.time()
+    tables_dir = tmp / preset.version
+    tables_dir.mkdir(parents=True)
+    maps = {loc: build_map(loc) for loc in LOCATIONS}  # built before forking: workers share them
+    (tmp / "maps" / "expansion").mkdir(parents=True)
+    for loc in maps:
+        (tmp / "maps" / "expansion" / f"{loc}.json").write_bytes(_expansion_json(loc))
+        (tmp / "maps" / f"{MAP_HASHES[loc]}.png").write_bytes(_prior_png(loc))
+
+    _JOB.update(preset=preset, seed=seed)
+    stack = contextlib.ExitStack()
+    handles = {k: stack.enter_context(open(tables_dir / f"{k}.json", "w")) for k in SCENE_TABLES}  # noqa: SIM115
+    first = dict.fromkeys(SCENE_TABLES, True)
+    prediction: dict[str, list[str]] = {}
+    violations: list[dict] = []
+    phases: dict[str, dict] = {}
+    stats_total = {
+        "annotations": 0,
+        "instances": 0,
+        "prediction_tokens": 0,
+        "violations": 0,
+        "violations_unobserved": 0,
+    }
+    logs_by_location: dict[str, list[str]] = {}
+    bar = _progress(progress)
+    try:
+        for fh in handles.values():
+            fh.write("[\n")
+        with bar:
+            task = bar.add_task(f"world {preset.name}", total=len(preset.scenes))
+            for idx, frags, pred, viol, ph, st in _results(len(preset.scenes), workers):
+                spec = preset.scenes[idx]
+                for k, text in frags.items():
+                    if not text:
+                        continue
+                    if not first[k]:
+                        handles[k].write(",\n")
+                    handles[k].write(text)
+                    first[k] = False
+                prediction.update(pred)
+                violations.extend(viol)
+                phases.update(ph)
+                for k in stats_total:
+                    stats_total[k] += st[k]
+                logs_by_location.setdefault(spec.location, []).append(tok("log", seed, spec.name))
+                bar.advance(task)
+        for fh in handles.values():
+            fh.write("\n]\n")
+    finally:
+        stack.close()
+    for k, recs in global_tables(preset, logs_by_location).items():
+        _write_json(tables_dir / f"{k}.json", recs)
+    _write_json(tmp / "maps" / "prediction" / "prediction_scenes.json", prediction)
+    side = tmp / SIDE_DIR
+    _write_json(side / "violations.json", violations)
+    _write_json(side / "signal_phases.json", phases)
+    n_samples = sum(40 for _ in preset.scenes)
+    elapsed = time.time() - t_start
+    world = {
+        "preset": preset.name,
+        "seed": seed,
+        "generator_version": GENERATOR_VERSION,
+        "version": preset.version,
+        "config_hash": config_hash(preset, seed),
+        "pred_stride": preset.pred_stride,
+        "annot_radius_m": preset.annot_radius_m,
+        "scenes": [
+            {
+                "name": s.name,
+                "location": s.location,
+                "city": "boston" if s.location.startswith("boston") else "singapore",
+                "split": s.split,
+                "token": tok("scene", seed, s.name),
+            }
+            for s in preset.scenes
+        ],
+        "counts": {"scenes": len(preset.scenes), "samples": n_samples, **stats_total},
+        "drive_side": {loc: build_map(loc).drive for loc in LOCATIONS},
+        "generation_seconds": round(elapsed, 2),
+        "workers": workers,
+    }
+    _write_json(side / "world.json", world)  # written last: its presence marks a complete world
+    return WorldSummary(
+        "",
+        preset.name,
+        preset.version,
+        seed,
+        len(preset.scenes),
+        n_samples,
+        stats_total["annotations"],
+        stats_total["prediction_tokens"],
+        stats_total["violations"],
+        round(elapsed, 2),
+    )
+
+
+def _progress(enabled: bool):
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
+
+    return Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("scenes"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        disable=not enabled,
+        transient=False,
+    )
+
+
+def _clean_stale(out: Path) -> None:
+    """Remove partial outputs of earlier interrupted runs on the same target (dead pids only)."""
+    for p in out.parent.glob(f".{out.name}.partial-*"):
+        try:
+            pid = int(p.name.rsplit("-", 2)[-2])
+        except (ValueError, IndexError):
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            shutil.rmtree(p, ignore_errors=True)
+        except PermissionError:
+            pass
+
+
+def generate_world(
+    out: Path | str | None,
+    preset: str = "mini",
+    seed: int = 0,
+    force: bool = False,
+    workers: int | None = None,
+    progress: bool = False,
+    scene_limit: int | None = None,
+) -> WorldSummary:
+    """Generate the world of ``preset`` into ``out`` atomically.
+
+    Everything is written into a hidden sibling directory which is renamed onto ``out`` only
+    when complete, so an interrupted run never leaves a dataset the devkit would read.
+    ``scene_limit`` keeps only the first N scenes of the preset (quick checks; the scenes that
+    are kept are identical to the full preset's). The output is identical for any ``workers``.
+    """
+    out = check_target(Path(out) if out is not None else None, preset, force)
+    p = get_preset(preset)
+    if scene_limit is not None:
+        p = replace(p, scenes=p.scenes[: max(1, int(scene_limit))])
+    workers = max(1, int(workers if workers is not None else (os.cpu_count() or 1)))
+    _clean_stale(out)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        summary = write_world(tmp, p, seed, workers, progress)
+        old = None
+        if out.exists():
+            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+            out.rename(old)
+        tmp.rename(out)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    summary.out = str(out)
+    return summary
