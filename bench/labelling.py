@@ -128,26 +128,14 @@ def bench_rules(dataroot: str, n_samples: int, k: int) -> dict:
     }
 
 
-def bench_rasters(dataroot: str, n_samples: int) -> dict:
-    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+def bench_rasters(dataroot: str, n_samples: int, reps: int) -> dict:
+    """Fast renderer vs the devkit's (memoised) InputRepresentation, side by side: bench/raster.py."""
+    import importlib.util
 
-    from pipeline.labelling.job import load_devkit
-    from pipeline.labelling.raster import DevkitRasterizer, get_preset
-
-    _, helper = load_devkit(dataroot, "v1.0-mini")
-    toks = get_prediction_challenge_split("mini_train", dataroot=dataroot)[:n_samples]
-    out = {}
-    for preset in ("test", "cpu", "paper"):
-        for cached in (False, True):
-            r = DevkitRasterizer(helper, get_preset(preset), cached=cached)
-            r.render(*toks[0].split("_"))  # warm
-            t0 = time.perf_counter()
-            imgs = [r.render(*tok.split("_")) for tok in toks]
-            out[(preset, cached)] = 1e3 * (time.perf_counter() - t0) / len(toks)
-            if cached:
-                plain = DevkitRasterizer(helper, get_preset(preset), cached=False)
-                out[(preset, "equal")] = all(np.array_equal(a, plain.render(*t.split("_"))) for a, t in zip(imgs[:5], toks[:5], strict=True))
-    return out
+    spec = importlib.util.spec_from_file_location("bench_raster", Path(__file__).with_name("raster.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.bench(dataroot, "v1.0-mini", n_samples, reps)
 
 
 def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray) -> dict:
@@ -186,7 +174,7 @@ def main() -> None:
     args = ap.parse_args()
 
     rules = bench_rules(args.dataroot, args.samples, args.k)
-    rasters = bench_rasters(args.dataroot, min(args.samples, 15))
+    rasters = bench_rasters(args.dataroot, min(args.samples, 30), args.reps)
     workers = bench_workers(args.dataroot, args.limit, args.reps, rules["anchors"])
 
     med1, med2 = statistics.median(workers[1]), statistics.median(workers[2])
@@ -196,7 +184,9 @@ def main() -> None:
     # Projection: 32k samples x 4 rules x 415 anchors on 2 workers at the measured 2-worker scaling.
     n_proj = 32_000
     lab_s = n_proj * full_ms * scale / 1e3
-    ras_s = n_proj * rasters[("cpu", True)] / 1e3
+    med = statistics.median
+    ras_ms = med(rasters["cpu"]["fast_cpu"])
+    ras_s = n_proj * ras_ms / 1e3
     par = statistics.median(speedups)
     lines = [
         "# Labelling benchmarks (`bench/labelling.py`)",
@@ -219,17 +209,17 @@ def main() -> None:
         "Note: our four rules do more work than the reference's two (vehicle footprints instead of",
         "points, signal inference, agents, crossings), so the like-for-like ratio is the second row.",
         "",
-        "## Rasters: devkit `InputRepresentation` vs the same with memoised map queries (what the build uses)",
+        "## Rasters: fast renderer (the build's default) vs the devkit's `InputRepresentation` (memoised map queries)",
         "",
-        "| preset | plain devkit ms / sample | cached queries ms / sample | speed-up | pixel-identical (5 samples) |",
+        "| preset | fast == devkit (pixel-identical) | devkit ms / sample | fast ms / sample | speed-up |",
         "| --- | --- | --- | --- | --- |",
         *[
-            f"| {p} | {rasters[(p, False)]:.1f} | {rasters[(p, True)]:.1f} | {rasters[(p, False)] / rasters[(p, True)]:.2f}x | {rasters[(p, 'equal')]} |"
+            f"| {p} | {rasters[p]['identical']}/{rasters[p]['n']} | {med(rasters[p]['dev_cpu']):.1f} | "
+            f"{med(rasters[p]['fast_cpu']):.2f} | {med(rasters[p]['speedup']):.1f}x |"
             for p in ("test", "cpu", "paper")
         ],
         "",
-        "The remaining cost is the devkit's per-record scans (`get_records_in_patch`, `_get_layer_polygon`),",
-        "lane drawing and the agent boxes; an STRtree-backed query layer is the next step.",
+        f"CPU time per sample, median of {args.reps} alternating reps; details in bench/results/raster.md.",
         "",
         f"## Dask: 1 vs 2 workers (chunk stage wall time, cpu rasters + 4 rules, {args.limit} tokens/split, {args.reps} reps)",
         "",
@@ -245,8 +235,9 @@ def main() -> None:
         "",
         f"- labels: {n_proj} x {full_ms * scale:.1f} ms (linear in K from K = {rules['K']}) = {lab_s / 60:.1f} min on one core,",
         f"  {lab_s / par / 60:.1f} min on 2 workers at the measured {par:.2f}x;",
-        f"- cpu rasters: {n_proj} x {rasters[('cpu', True)]:.1f} ms = {ras_s / 60:.1f} min on one core, {ras_s / par / 60:.1f} min on 2 workers;",
-        f"- total about {(lab_s + ras_s) / par / 60:.1f} min (target <= 10 min). Real maps are larger than the synthetic",
+        f"- cpu rasters (fast renderer): {n_proj} x {ras_ms:.2f} ms = {ras_s / 60:.1f} min on one core, {ras_s / par / 60:.1f} min on 2 workers;",
+        f"- total about {(lab_s + ras_s) / par / 60:.1f} min (target <= 10 min); at the ~1.8x two-worker scaling that",
+        f"  ecosystem.md §6 measured on an idle machine: {(lab_s + ras_s) / 1.8 / 60:.1f} min. Real maps are larger than the synthetic",
         "  ones; the STRtree queries keep the per-sample cost close to flat in map size, the devkit raster does not.",
         "",
     ]

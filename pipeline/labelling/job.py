@@ -79,6 +79,7 @@ class BuildConfig:
     rules_dir: str = "rules"
     rules: tuple[str, ...] | None = None  # None: every approved rule in rules_dir
     raster: str = "cpu"
+    renderer: str = "fast"  # "fast" (our re-implementation) or "devkit" (its InputRepresentation)
     anchors_k: int = 415
     anchors_pkl: str | None = None
     workers: int | None = None  # None: one per core; 0: in-process, serial
@@ -212,9 +213,9 @@ def _context_builder(state: dict):
 def _rasterizer(state: dict, cfg: dict):
     key = canonical_hash(cfg)
     if key not in state["rasterizers"]:
-        from pipeline.labelling.raster import DevkitRasterizer
+        from pipeline.labelling.raster import make_rasterizer
 
-        state["rasterizers"][key] = DevkitRasterizer(state["helper"], RasterConfig(**cfg))
+        state["rasterizers"][key] = make_rasterizer(state["helper"], RasterConfig(**cfg))
     return state["rasterizers"][key]
 
 
@@ -381,7 +382,7 @@ def _validate_inputs(cfg: BuildConfig):
             f"pass the --version that the dataroot holds"
         )
     try:
-        get_preset(cfg.raster)
+        get_preset(cfg.raster, cfg.renderer)
     except ValueError as exc:
         raise BuildError(str(exc)) from None
     if cfg.anchors_k < 1:
@@ -582,7 +583,7 @@ def build(cfg: BuildConfig) -> BuildResult:
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     dataroot, rules_dir, rules = _validate_inputs(cfg)
-    raster = get_preset(cfg.raster)
+    raster = get_preset(cfg.raster, cfg.renderer)
     identity = dataroot_identity(dataroot, cfg.version)
     pkl_sha = None
     if cfg.anchors_pkl:

@@ -1,16 +1,23 @@
-"""Agent-centric BEV rasters (the paper's CoverNet input), rendered by the devkit.
+"""Agent-centric BEV rasters (the paper's CoverNet input): the devkit's picture, two renderers.
 
-We use the devkit's own ``InputRepresentation(StaticLayerRasterizer, AgentBoxesWithFadedHistory,
-Rasterizer)`` at the preset's resolution rather than a re-implementation: it is the reference
-picture every nuScenes CoverNet baseline was trained on, and at the CPU preset's 96 px it costs a
-few milliseconds. Layers: drivable area (white), ped crossings (slate grey), walkways (blue) and
+The picture is the devkit's own ``InputRepresentation(StaticLayerRasterizer,
+AgentBoxesWithFadedHistory, Rasterizer)`` at the preset's resolution: the reference every nuScenes
+CoverNet baseline was trained on. ``RasterConfig.renderer`` picks who draws it:
+
+- ``"fast"`` (default): :mod:`pipeline.labelling.fast_raster`, our re-implementation with STRtree
+  queries and vectorised geometry over the same OpenCV primitives; pixel-identical to the devkit
+  on the tested samples at every preset and ~10x faster (bench/results/raster.md);
+- ``"devkit"``: the devkit's classes themselves (with memoised map queries, below).
+
+The renderer is part of the raster config, hence of the dataset hash and the manifest. Layers: drivable area (white), ped crossings (slate grey), walkways (blue) and
 lanes coloured by heading; agent boxes with 1 s of faded history (target agent red).
 
 Devkit geometry: the square work canvas is ``2 * max(ahead, behind, left, right)`` metres, cropped
 to rows ``[0, (ahead + behind) / res)`` and columns centred on the agent, so the output is
 ``(ahead + behind) / res`` x ``(left + right) / res`` pixels with the agent at row ``ahead / res``.
 ``resolution`` is metres per pixel (the devkit's docstrings sometimes say pixels per metre).
-Note the devkit draws lanes with a fixed 5 px line width, so lanes look wider at coarse presets.
+Note the devkit draws lanes with cv2 thickness 5 at every resolution (OpenCV paints a 7 px wide
+stroke), so lanes look wider at coarse presets (10.5 m at the test preset).
 
 Speed: the devkit rebuilds every shapely polygon of a layer from its node tokens on every query
 (``extract_polygon``) and re-discretises every nearby lane's arcline path per sample; on the
@@ -21,7 +28,7 @@ code untouched, so the rasters are pixel-identical to the plain devkit's (tested
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -36,6 +43,7 @@ class RasterConfig:
     meters_left: float = 24.0
     meters_right: float = 24.0
     history_s: float = 1.0
+    renderer: str = "fast"
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -55,13 +63,30 @@ RASTER_PRESETS: dict[str, RasterConfig] = {
 }
 
 
-def get_preset(name: str) -> RasterConfig:
+#: Who draws the raster: our fast re-implementation or the devkit's own classes (same picture).
+RENDERERS: tuple[str, ...] = ("fast", "devkit")
+
+
+def get_preset(name: str, renderer: str = "fast") -> RasterConfig:
     try:
         cfg = RASTER_PRESETS[name]
     except KeyError:
         raise ValueError(f"unknown raster preset {name!r}; choose one of {sorted(RASTER_PRESETS)}") from None
+    if renderer not in RENDERERS:
+        raise ValueError(f"unknown raster renderer {renderer!r}; choose one of {list(RENDERERS)}")
     assert cfg.shape[:2] == (cfg.size_px, cfg.size_px), cfg
-    return cfg
+    return replace(cfg, renderer=renderer)
+
+
+def make_rasterizer(helper, cfg: RasterConfig):
+    """The renderer that ``cfg.renderer`` names; both have ``render(instance, sample) -> uint8 [H, W, 3]``."""
+    if cfg.renderer == "fast":
+        from pipeline.labelling.fast_raster import FastRasterizer
+
+        return FastRasterizer(helper, cfg)
+    if cfg.renderer == "devkit":
+        return DevkitRasterizer(helper, cfg)
+    raise ValueError(f"unknown raster renderer {cfg.renderer!r}; choose one of {list(RENDERERS)}")
 
 
 def cache_map_queries(nusc_map) -> None:
