@@ -1,0 +1,212 @@
+"""`shift-train`: train, evaluate and run the paper's experiments on `shift-label build` artifacts.
+
+Every command takes a preset (`--preset cpu-small|paper|path.toml`) and any number of
+`--set section.key=value` overrides; the resolved config is saved in the run directory. Bad input
+(a missing artifact dir, a schema mismatch, an unknown model or preset, a bad override) prints one
+line naming the problem and the fix, and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from model.config import MODELS, Config, ConfigError, available_presets, load_config
+
+app = typer.Typer(
+    name="shift-train",
+    help=(
+        "Train and evaluate SHIFT (HetSNGP with traffic-rule priors) and its baselines on the "
+        "artifacts of `shift-label build`. Stage 1 learns a rule prior (which anchors comply with "
+        "the rules), stage 2 the posterior on the ground-truth anchors regularised by that prior; "
+        "`run` does both, `evaluate` scores a run on the test role, `experiment` reproduces the "
+        "paper's tables over seeds. Models: " + ", ".join(MODELS) + ". Presets: cpu-small (default, "
+        "2 CPU cores), paper (ResNet-50, 480 px, GPU)."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+err = Console(stderr=True)
+
+ArtifactsOpt = typer.Option(..., "--artifacts", "-a", help="Dataset dir written by `shift-label build` (holds manifest.json).")
+OutOpt = typer.Option(..., "--out", "-o", help="Run directory to create (or resume).")
+ModelOpt = typer.Option("shift", "--model", "-m", help=f"One of: {', '.join(MODELS)}.")
+PresetOpt = typer.Option("cpu-small", "--preset", "-p", help="Preset name or a .toml path.")
+SetOpt = typer.Option(None, "--set", "-s", help="Override, repeatable: section.key=value (e.g. stage2.lr=0.01).")
+SeedOpt = typer.Option(None, "--seed", help="Random seed (run.seed).")
+DeviceOpt = typer.Option(None, "--device", help="auto | cpu | cuda[:N] (run.device).")
+ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run from its last checkpoint.")
+QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars.")
+
+
+def _fail(msg: str) -> None:
+    err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+def _known_errors() -> tuple[type[BaseException], ...]:
+    from model.train import TrainingError
+
+    errors: tuple[type[BaseException], ...] = (ConfigError, TrainingError, FileNotFoundError)
+    from model.data import ArtifactError  # manifest, schema version, unreadable files
+    from model.priors import PriorError  # missing, corrupt or mismatched priors
+
+    return (*errors, ArtifactError, PriorError)
+
+
+def _config(preset: str, sets: list[str] | None, *, artifacts: str | None = None, model: str | None = None,
+            seed: int | None = None, device: str | None = None, quiet: bool = False,
+            extra: list[str] | None = None) -> Config:
+    overrides = list(extra or [])
+    if artifacts is not None:
+        overrides.append(f"data.artifacts={artifacts}")
+    if model is not None:
+        if model not in MODELS:
+            raise ConfigError(f"unknown model {model!r}; choose one of {', '.join(MODELS)}")
+        overrides.append(f"model.name={model}")
+    if seed is not None:
+        overrides.append(f"run.seed={seed}")
+    if device is not None:
+        overrides.append(f"run.device={device}")
+    if quiet:
+        overrides.append("run.progress=false")
+    return load_config(preset, [*overrides, *(sets or [])])
+
+
+def _guard(fn):
+    """Turn the known bad-input errors into one line + exit 2 (others keep their traceback)."""
+
+    @functools.wraps(fn)
+    def wrapped(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except _known_errors() as e:
+            _fail(str(e) if not isinstance(e, FileNotFoundError) else f"file not found: {e.filename or e}")
+
+    return wrapped
+
+
+@app.command()
+@_guard
+def stage1(
+    artifacts: str = ArtifactsOpt, out: Path = OutOpt, model: str = ModelOpt, preset: str = PresetOpt,
+    sets: list[str] = SetOpt, mode: str = typer.Option(None, "--mode", help="unified | chained (stage1.mode)."),
+    seed: int = SeedOpt, device: str = DeviceOpt, resume: bool = ResumeOpt, quiet: bool = QuietOpt,
+) -> None:
+    """Stage 1: learn the rule prior (multi-label rule compliance of every anchor); writes the prior to OUT/prior/."""
+    from model.train import run_stage1
+
+    extra = [f"stage1.mode={mode}"] if mode else []
+    cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
+    path = run_stage1(cfg, out, resume=resume)
+    err.print(f"prior written to {path}")
+
+
+@app.command()
+@_guard
+def stage2(
+    artifacts: str = ArtifactsOpt, out: Path = OutOpt, model: str = ModelOpt, preset: str = PresetOpt,
+    prior: Path = typer.Option(None, "--prior", help="Prior directory from `shift-train stage1` (OUT/prior; models with rules)."),
+    from_scratch: bool = typer.Option(False, "--from-scratch", help="Random init instead of the prior's weights."),
+    sets: list[str] = SetOpt, seed: int = SeedOpt, device: str = DeviceOpt, resume: bool = ResumeOpt,
+    quiet: bool = QuietOpt,
+) -> None:
+    """Stage 2: train the posterior on the ground-truth anchors, regularised by --prior."""
+    from model.train import run_stage2
+
+    extra = ["stage2.init_from_prior=false"] if from_scratch else []
+    cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
+    res = run_stage2(cfg, out, prior, resume=resume)
+    err.print(f"best epoch {res.best_epoch + 1}: val NLL {res.best_value:.4f}; run dir {out}")
+
+
+@app.command()
+@_guard
+def run(
+    artifacts: str = ArtifactsOpt, out: Path = OutOpt, model: str = ModelOpt, preset: str = PresetOpt,
+    sets: list[str] = SetOpt, from_scratch: bool = typer.Option(False, "--from-scratch", help="Stage 2 from random init."),
+    evaluate: bool = typer.Option(True, "--evaluate/--no-evaluate", help="Evaluate on the test role at the end."),
+    seed: int = SeedOpt, device: str = DeviceOpt, resume: bool = ResumeOpt, quiet: bool = QuietOpt,
+) -> None:
+    """Stage 1 (if the model uses rules) + stage 2 (+ evaluation) into one run directory."""
+    from model.evaluate import evaluate_run
+    from model.train import run_full
+
+    extra = ["stage2.init_from_prior=false"] if from_scratch else []
+    cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
+    res, _ = run_full(cfg, out, resume=resume)
+    err.print(f"best epoch {res.best_epoch + 1}: val NLL {res.best_value:.4f}")
+    if evaluate and os.environ.get("RANK", "0") == "0":  # under torchrun: rank 0 only
+        _print_metrics(evaluate_run(out))
+
+
+@app.command("evaluate")
+@_guard
+def evaluate_cmd(
+    run_dir: Path = typer.Argument(..., help="A run directory of `shift-train run` / `stage2`."),
+    role: str = typer.Option(None, "--role", help="train | val | test (default eval.role = test)."),
+    figures: int = typer.Option(None, "--figures", help="Number of BEV figures (eval.n_qualitative)."),
+    artifacts: str = typer.Option(None, "--artifacts", "-a", help="Use another artifact dir (same anchors)."),
+    device: str = DeviceOpt,
+) -> None:
+    """Score a trained run: metrics.json, reliability diagram and BEV figures in RUN_DIR/eval/."""
+    from model.evaluate import evaluate_run
+
+    _print_metrics(evaluate_run(run_dir, role=role, n_qualitative=figures, device=device, artifacts=artifacts))
+
+
+@app.command()
+@_guard
+def experiment(
+    name: str = typer.Argument(..., help="full | reduced | geo | ablation (the paper's Tables I-IV)."),
+    artifacts: str = ArtifactsOpt,
+    out: Path = typer.Option(Path("results"), "--out", "-o", help="Results root; writes OUT/NAME/."),
+    seeds: str = typer.Option("0,1,2,3,4", "--seeds", help="Comma-separated seeds, or a count (e.g. 3)."),
+    preset: str = PresetOpt, sets: list[str] = SetOpt,
+    rows: str = typer.Option(None, "--rows", help="Comma-separated row slugs or model names to run (default all)."),
+    fresh: bool = typer.Option(False, "--fresh", help="Retrain even where finished runs exist."),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="Runs trained in parallel processes (2 on a 2-core machine)."),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Run a named protocol over seeds and write OUT/NAME/table.md (mean ± std), like the paper."""
+    from model.experiments import run_experiment
+
+    seed_list = list(range(int(seeds))) if seeds.strip().isdigit() and "," not in seeds else \
+        [int(s) for s in seeds.split(",") if s.strip()]
+    extra = list(sets or []) + (["run.progress=false"] if quiet else [])
+    load_config(preset, extra)  # fail fast on a bad preset/override
+    if not Path(artifacts).is_dir():
+        raise ConfigError(f"artifact directory {artifacts!r} does not exist; build one with `shift-label build`")
+    table = run_experiment(name, artifacts, out=out, seeds=seed_list, preset=preset, overrides=extra,
+                           resume=not fresh, rows=rows.split(",") if rows else None, jobs=jobs,
+                           log=lambda s: err.print(s, highlight=False, markup=False))
+    sys.stdout.write(table.read_text())
+
+
+@app.command()
+def presets() -> None:
+    """List the available presets."""
+    for p in available_presets():
+        typer.echo(p)
+
+
+def _print_metrics(metrics: dict) -> None:
+    from rich.table import Table
+
+    t = Table(title="evaluation")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    for k, v in metrics.items():
+        if isinstance(v, float):
+            t.add_row(k, f"{v:.4f}")
+    Console().print(t)
+
+
+if __name__ == "__main__":
+    app()

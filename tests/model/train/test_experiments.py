@@ -1,0 +1,65 @@
+"""The experiment runner on a tiny protocol: table shape, prior sharing, reuse of finished runs."""
+
+import json
+
+import pytest
+
+from model.experiments import PROTOCOLS, format_table, run_experiment
+
+from .helpers import TINY
+
+
+def test_full_protocol_table(tiny_artifacts, tmp_path):
+    logs = []
+    table = run_experiment("full", str(tiny_artifacts), out=tmp_path, seeds=[0],
+                           overrides=[*TINY, "stage2.epochs=1", "eval.n_qualitative=0"], log=logs.append)
+    text = table.read_text()
+    lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
+    header = lines[0]
+    for col in ("minADE₁", "minADE₅", "minFDE₁", "NLL", "ECE", "RNK", "RuleViol₁"):
+        assert col in header
+    labels = [r.label for r in PROTOCOLS["full"].rows]
+    for label in labels:
+        row = next(ln for ln in lines if ln.startswith(f"| {label} |"))
+        assert row.count("±") == 7
+    assert "over 1 seed(s)" in text and "| shift |" in text and "| covernet |" in text
+    # stage-1 priors: sngp unified, hetsngp unified, hetsngp chained -> 3 per seed
+    assert len(list((tmp_path / "priors").iterdir())) == 3
+    res = json.loads((tmp_path / "full" / "results.json").read_text())
+    assert [len(r["per_seed"]) for r in res["rows"]] == [1] * 5
+    assert (tmp_path / "full" / "configs" / "shift-unified-prior.toml").exists()
+
+    # a second protocol reuses the identical stage-1 prior (SHIFT unified) and finished runs
+    n_priors = len(list((tmp_path / "priors").iterdir()))
+    run_experiment("ablation", str(tiny_artifacts), out=tmp_path, seeds=[0], rows=["shift-unified-prior"],
+                   overrides=[*TINY, "stage2.epochs=1", "eval.n_qualitative=0"], log=logs.append)
+    assert len(list((tmp_path / "priors").iterdir())) == n_priors
+    again = run_experiment("full", str(tiny_artifacts), out=tmp_path, seeds=[0],
+                           overrides=[*TINY, "stage2.epochs=1", "eval.n_qualitative=0"], log=logs.append)
+    strip = lambda t: t.split("**Prediction latency**", 1)[0]  # noqa: E731  (timings vary)
+    assert strip(again.read_text()) == strip(text)
+
+
+def test_pivot_layout_for_reduced_data():
+    rows = PROTOCOLS["reduced"].rows
+    results = {r.slug: [{"minADE_1": 1.0 + i, "minADE_5": 0.5, "minFDE_1": 2.0, "NLL": 3.0, "RNK": 4.0}
+                        for i in range(2)] for r in rows}
+    text = format_table(PROTOCOLS["reduced"], results, [0, 1])
+    assert "| Model | minADE₁ 50% | minADE₁ 10% |" in text
+    # mean 1.5, sample std of (1, 2) = 0.707
+    assert "| SHIFT (unified prior) | 1.50 ± 0.71 | 1.50 ± 0.71 |" in text
+
+
+@pytest.mark.slow
+def test_parallel_jobs_give_the_same_results(tiny_artifacts, tmp_path):
+    kw = dict(seeds=[0], rows=["covernet", "sngp-rules"], overrides=[*TINY, "stage2.epochs=1",
+                                                                     "eval.n_qualitative=0"], log=lambda s: None)
+    run_experiment("full", str(tiny_artifacts), out=tmp_path / "serial", jobs=1, **kw)
+    run_experiment("full", str(tiny_artifacts), out=tmp_path / "parallel", jobs=2, **kw)
+
+    def metrics(root):
+        rows = json.loads((root / "full" / "results.json").read_text())["rows"]
+        return {r["slug"]: {k: v for k, v in r["per_seed"][0].items()
+                            if "latency" not in k and "throughput" not in k} for r in rows}
+
+    assert json.dumps(metrics(tmp_path / "serial")) == json.dumps(metrics(tmp_path / "parallel"))
