@@ -25,7 +25,8 @@ BIN = Path(sys.executable).parent
 console = Console(stderr=True)
 
 PRESET = os.environ.get("SHIFT_DEMO_PRESET", "small")
-SEEDS = os.environ.get("SHIFT_DEMO_SEEDS", "5")
+SEEDS = os.environ.get("SHIFT_DEMO_SEEDS", "3")
+JOBS = os.environ.get("SHIFT_DEMO_JOBS", "2")
 WORLD = Path("data/worlds") / PRESET
 VERSION = "v1.0-mini" if PRESET == "mini" else "v1.0-trainval"
 
@@ -57,10 +58,9 @@ def main() -> None:
     dataset = run("shift-label", "build", "--dataroot", str(WORLD), "--version", VERSION,
                   "--out", "data/artifacts", "--raster", "cpu", capture=True).strip().splitlines()[-1]
     run("shift-label", "stats", "--artifacts", dataset)
-    run("shift-train", "experiment", "full", "--artifacts", dataset, "--out", "results", "--seeds", SEEDS)
-    table = ROOT / "results" / "full" / "table.md"
-    if table.exists():
-        print(table.read_text())
+    # The experiment prints its Markdown table (also written to results/full/table.md).
+    run("shift-train", "experiment", "full", "--artifacts", dataset, "--out", "results",
+        "--seeds", SEEDS, "--jobs", JOBS, "--quiet")
     console.print(f"[bold green]demo finished in {(time.perf_counter() - t0) / 60:.1f} min[/]")
 
 

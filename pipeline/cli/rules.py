@@ -6,6 +6,7 @@
     shift-rules review               review pending candidates (interactive), or
     shift-rules review --list        / review <id> --approve / review <id> --reject --reason "..."
     shift-rules index                build or inspect the retrieval index; --query to test it
+    shift-rules pin <id> --reviewer  re-approve a hand-edited rule in rules/ (static checks, new hash)
 """
 
 from __future__ import annotations
@@ -228,6 +229,48 @@ def index(
         for h in retrieve(idx, query, k_knowledge=k):
             console.print(f"{h.distance:.3f}  {h.passage.id}  layers={list(h.passage.layers)}",
                           markup=False)
+
+
+@app.command()
+def pin(
+    rule_id: str = typer.Argument(..., help="Id of a rule in rules/ whose source was edited by hand."),
+    reviewer: str = typer.Option(..., "--reviewer", help="Who reviewed the edited source (recorded as approved_by)."),
+    workspace: Path | None = WorkspaceOpt,
+) -> None:
+    """Re-approve a hand-edited rule in place: static checks, then a new pinned sha256.
+
+    The labeller refuses a rule whose source no longer matches the sha256 in its .toml. After a
+    maintainer has edited and reviewed a rule file, `pin` runs the same static checks as for LLM
+    candidates and re-pins it, keeping its text, rule set and provenance and recording the
+    reviewer, the time and the previous hash. `shift-label build` then relabels only this rule.
+    """
+    from pipeline.authoring.static_check import check_source, errors
+    from pipeline.authoring.workspace import Workspace
+    from pipeline.rulekit.loader import RuleIntegrityError, read_meta, write_rule
+
+    console = Console(highlight=False, soft_wrap=True)
+    rules_dir = Workspace.resolve(workspace).rules_dir
+    py_path, toml_path = rules_dir / f"{rule_id}.py", rules_dir / f"{rule_id}.toml"
+    if not py_path.is_file():
+        _fail(console, f"no rule file {py_path}; `shift-rules review` approves new rules")
+    try:
+        meta = read_meta(toml_path)
+    except RuleIntegrityError as exc:
+        _fail(console, str(exc))
+    code = py_path.read_text(encoding="utf-8")
+    bad = errors(check_source(code))
+    if bad:
+        _fail(console, f"{py_path} fails the static checks, not pinned: " + "; ".join(map(str, bad)))
+    import hashlib
+
+    new_hash = hashlib.sha256(code.encode("utf-8")).hexdigest()
+    if new_hash == meta["sha256"]:
+        console.print(f"{rule_id}: unchanged (sha256 {new_hash[:12]}), nothing to pin")
+        return
+    prov = {k: v for k, v in meta["provenance"].items() if k != "approved_at"}
+    prov |= {"approved_by": reviewer, "previous_sha256": meta["sha256"]}
+    write_rule(rules_dir, rule_id, code, {"text": meta["text"], "rule_set": meta["rule_set"], "provenance": prov})
+    console.print(f"{rule_id}: pinned sha256 {new_hash[:12]} (was {meta['sha256'][:12]}), approved by {reviewer}")
 
 
 if __name__ == "__main__":
