@@ -102,7 +102,8 @@ def evaluate(dataroot: Path, version: str) -> tuple[dict[str, Counts], dict, flo
                 observable |= bool(shapely.intersects(m["road_segment"].geoms[jn], obs.boxes).any())
             if observable:
                 counts["observable"].add(inferred, hidden)
-            for kind, flag in (("queue", est.queue[n]), ("cross", est.cross[n]), ("flow veto", est.flow[n])):
+            for kind, flag in (("queue", est.queue[n]), ("cross", est.cross[n]), ("flow veto", est.flow[n]),
+                               ("starting veto", est.starting[n])):
                 if flag:
                     evidence[kind][0] += 1
                     evidence[kind][1] += int(hidden == "red")
@@ -131,8 +132,8 @@ def main() -> None:
     lines += [counts[k].row(k) for k in order if k in counts]
     lines += ["", "| evidence | fired | of which hidden red |", "| --- | ---: | ---: |"]
     lines += [f"| {k} | {v[0]} | {v[1]} ({_ratio(v[1], v[0])}) |" for k, v in sorted(evidence.items())]
-    lines += ["", "Inference: `pipeline/rulekit/signals.py` (queue at the line or straight cross traffic "
-              "in the junction → red, unless our approach is flowing). No evidence → not red, so "
+    lines += ["", "Inference: `pipeline/rulekit/signals.py` (a queue stationary for 1 s at the line or straight cross traffic "
+              "in the junction → red, unless our approach is flowing or pulling away from the line). No evidence → not red, so "
               "recall is bounded by how often an approach has anything to observe.", ""]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".md.tmp")

@@ -18,6 +18,15 @@ epsilon with exactly K anchors may not exist. Tie-break (deterministic): take th
 bisected epsilon whose cover has <= K anchors (a valid epsilon-cover of every subsampled future)
 and add the remaining anchors by farthest-point insertion (the future with the largest max-L2
 distance to its nearest anchor), which only shrinks the covering radius.
+
+Pinned standstill anchor (a deliberate addition to CoverNet's pure greedy cover, on by default,
+``--no-standstill-anchor`` to turn off). Stopped agents are a large share of prediction samples
+(41 % on the embedded world, queued at lights and stop lines; many in real traffic), yet the
+greedy cover centres its anchor on some *creeping* future that merely lies within epsilon of
+standing still. Such a class "crosses" the stop line its agent waits at, so every waiting
+agent's ground-truth anchor violates the stop rules, and the model can never predict "stays".
+We therefore pin the zero trajectory as anchor 0 and let the greedy cover choose the other
+K - 1 (the futures it already covers count as covered). The cover criterion is unchanged.
 """
 
 from __future__ import annotations
@@ -133,12 +142,13 @@ def closest_anchor(futures: np.ndarray, anchors: np.ndarray) -> tuple[np.ndarray
     return cls.astype(np.int16), d[np.arange(len(cls)), cls].astype(np.float32)
 
 
-def greedy_cover(covers: np.ndarray) -> list[int]:
+def greedy_cover(covers: np.ndarray, initial: int = 0) -> list[int]:
     """Greedy set cover where every element is also a candidate.
 
     Args:
         covers: bool [M, M], ``covers[i, j]``: candidate i covers element j; must be symmetric
             (true for a distance threshold), which lets the update read contiguous rows.
+        initial: the first ``initial`` candidates are chosen up front (pinned anchors).
     Returns:
         indices of the chosen candidates, in pick order. Ties go to the lowest index.
 
@@ -149,6 +159,11 @@ def greedy_cover(covers: np.ndarray) -> list[int]:
     counts = covers.sum(axis=1, dtype=np.int64)
     uncovered = np.ones(m, dtype=bool)
     chosen: list[int] = []
+    for c in range(initial):
+        newly = covers[c] & uncovered
+        uncovered &= ~newly
+        counts -= covers[newly].sum(axis=0, dtype=np.int64)
+        chosen.append(c)
     while uncovered.any():
         c = int(np.argmax(counts))
         newly = covers[c] & uncovered
@@ -176,11 +191,13 @@ def cover_exactly_k(
     max_cover: int = 8000,
     seed: int = 0,
     iters: int = 40,
+    standstill: bool = True,
 ) -> AnchorSet:
     """Anchor set of exactly ``k`` trajectories from training futures [N, 12, 2].
 
     Bisection on epsilon over [0, max pairwise distance]; see the module docstring for the
-    subsample and the exact-K tie-break.
+    subsample, the exact-K tie-break and the pinned standstill anchor (``standstill``: anchor
+    0 is the zero trajectory).
 
     Raises:
         ValueError: fewer than ``k`` distinct futures (no k-anchor set exists).
@@ -201,6 +218,11 @@ def cover_exactly_k(
         sub = uniq[np.sort(rng.choice(uniq.shape[0], max_cover, replace=False))]
     else:
         sub = uniq
+    n_sub, pinned = int(sub.shape[0]), 0
+    if standstill:
+        zero = np.zeros((1, NUM_STEPS, 2), np.float32)
+        sub = np.concatenate([zero, sub[np.abs(sub).reshape(len(sub), -1).max(axis=1) > 0]])
+        pinned = 1
     dist = max_l2_distance(sub, sub)
     lo, hi = 0.0, float(dist.max())
     best_le: tuple[float, list[int]] | None = None  # smallest eps seen with <= k anchors
@@ -209,7 +231,7 @@ def cover_exactly_k(
 
     def run(eps: float) -> list[int]:
         if eps not in cache:
-            cache[eps] = greedy_cover(dist <= eps)
+            cache[eps] = greedy_cover(dist <= eps, initial=pinned)
         return cache[eps]
 
     chosen = run(hi)
@@ -238,7 +260,7 @@ def cover_exactly_k(
         source="set-cover",
         n_train_futures=n,
         coverage_all=coverage_all,
-        n_cover_subsample=int(sub.shape[0]),
+        n_cover_subsample=n_sub,
     )
 
 

@@ -87,6 +87,7 @@ class BuildConfig:
     seed: int = 0
     chunk_size: int = DEFAULT_CHUNK_SIZE
     max_cover: int = 8000
+    standstill_anchor: bool = True
     limit: int | None = None  # N strided tokens of each split (quick builds, tests, benches)
     quiet: bool = False
 
@@ -409,7 +410,8 @@ def _base_key(identity: dict, cfg: BuildConfig, raster: RasterConfig, pkl_sha: s
     return canonical_hash(
         {
             "identity": identity,
-            "anchors": {"k": cfg.anchors_k, "pkl": pkl_sha, "seed": cfg.seed, "max_cover": cfg.max_cover},
+            "anchors": {"k": cfg.anchors_k, "pkl": pkl_sha, "seed": cfg.seed, "max_cover": cfg.max_cover,
+                        "standstill": cfg.standstill_anchor},
             "raster": raster.as_dict(),
             "chunk_size": cfg.chunk_size,
             "limit": cfg.limit,
@@ -446,7 +448,8 @@ def _build_base(cfg: BuildConfig, nusc, helper, dataroot: Path, base_dir: Path, 
     else:
         train = tab.future[roles == "train"]
         try:
-            aset = cover_exactly_k(train, cfg.anchors_k, max_cover=cfg.max_cover, seed=cfg.seed)
+            aset = cover_exactly_k(train, cfg.anchors_k, max_cover=cfg.max_cover, seed=cfg.seed,
+                                   standstill=cfg.standstill_anchor)
         except ValueError as exc:
             raise BuildError(str(exc)) from None
     gt_class, gt_distance = closest_anchor(tab.future, aset.anchors)
@@ -710,7 +713,7 @@ def _assemble(cfg, out, ds_dir, base_dir, samples, aset, rules, raster, identity
         "versions": library_versions(),
         "config": {
             "anchors_k": cfg.anchors_k, "anchors_pkl": cfg.anchors_pkl, "seed": cfg.seed,
-            "chunk_size": cfg.chunk_size, "max_cover": cfg.max_cover, "limit": cfg.limit, "workers": cfg.workers,
+            "chunk_size": cfg.chunk_size, "max_cover": cfg.max_cover, "standstill_anchor": cfg.standstill_anchor, "limit": cfg.limit, "workers": cfg.workers,
             "scheduler": cfg.scheduler, "rules_dir": cfg.rules_dir, "base_cache": str(base_dir.relative_to(out)),
         },
     }

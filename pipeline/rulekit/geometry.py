@@ -134,6 +134,24 @@ def swept_footprints(points: np.ndarray, headings: np.ndarray, length: float, wi
     return out
 
 
+def step_boxes(points: np.ndarray, headings: np.ndarray, length: float, width: float) -> np.ndarray:
+    """[K, N-1] polygons: the area a ``length`` × ``width`` box covers during each step
+    (pose i-1 → i) of each path, as one rectangle from the rear of the box at pose i-1 to its
+    front at pose i, oriented along the step (``headings[:, i]``, which carries the previous
+    heading over sub-``MIN_STEP_M`` steps). One ``shapely.polygons`` call for all K × (N-1).
+
+    Used where *when* a box is somewhere matters (e.g. entering a crossing while it is
+    occupied); :func:`swept_footprints` is the exact union over the whole path. On curves the
+    rectangle follows the chord, like the footprints.
+    """
+    p0, p1 = points[:, :-1], points[:, 1:]
+    u = unit(headings[:, 1:])
+    n = np.stack([-u[..., 1], u[..., 0]], axis=-1) * (0.5 * width)
+    back, front = p0 - 0.5 * length * u, p1 + 0.5 * length * u
+    corners = np.stack([back + n, front + n, front - n, back - n], axis=-2)  # [K, N-1, 4, 2]
+    return shapely.polygons(corners)
+
+
 def box_polygons(xy: np.ndarray, yaw: np.ndarray, size: np.ndarray) -> np.ndarray:
     """[N] box footprints from centres [N, 2], headings [N] and nuScenes sizes [N, 3] (w, l, h)."""
     xy = np.asarray(xy, dtype=float).reshape(-1, 2)

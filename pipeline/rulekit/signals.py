@@ -4,7 +4,8 @@ nuScenes annotates no signal states, so the ``red_light`` rule infers, for each 
 stop line (one approach), whether its light is red *now*, from the annotated vehicles at this
 sample (their boxes, headings and 0.5 s finite-difference speeds):
 
-* **queue** (evidence of red): a vehicle stands (speed < ``QUEUE_SPEED``) on the approach with
+* **queue** (evidence of red): a vehicle stands (speed < ``QUEUE_SPEED`` over each of its last
+  two 0.5 s steps, i.e. stationary for the last 1 s) on the approach with
   its front between ``QUEUE_REACH_M`` before the line's near edge and ``QUEUE_PAST_M`` past its
   far edge, heading with the approach (cos ≥ 0.8). Long vehicles are measured by the front of
   the box, not the centre (trucks stop with their centre well before the line).
@@ -16,7 +17,11 @@ sample (their boxes, headings and 0.5 s finite-difference speeds):
   (speed ≥ ``MOVING_SPEED``, front within [-2, +10] m of the far edge, heading with us): our
   light is green or amber.
 
-``red = (queue or cross) and not flow``. Known limits: a vehicle stopped at the line on green
+* **starting** (evidence against red, a veto): a vehicle of the approach near the line speeds
+  up from (near) standstill over its last step: the queue pulls away, the light just turned
+  green (the backward-difference speed alone lags ~2 s behind a queue's start).
+
+``red = (queue or cross) and not flow and not starting``. Known limits: a vehicle stopped at the line on green
 (waiting to turn, blocked by a pedestrian or by traffic) reads as red; an unoccupied approach
 with no cross traffic reads as not red even when it is red (no evidence either way → not red,
 so the rule stays inactive rather than inventing violations); the speed is a backward
@@ -36,6 +41,18 @@ from pipeline.rulekit import geometry as geo
 from pipeline.rulekit.api import Agents, MapIndex, RuleContext
 
 QUEUE_SPEED: float = 1.0
+#: A queue vehicle must have been slower than ``QUEUE_SPEED`` over both of its last two 0.5 s
+#: steps (stationary for the last 1 s): a vehicle still braking into the queue is no evidence yet.
+QUEUE_SETTLED_STEPS: int = 2
+#: "Starting" (evidence against red): a vehicle of the approach, with its front between
+#: ``QUEUE_REACH_M`` before the line and ``FLOW_AFTER_M`` past it, that has sped up by at least
+#: ``START_DV`` to at least ``START_MIN_SPEED`` over its last step: the queue is pulling away,
+#: the light has just turned green. (Queues pull away at ~1-2 m/s^2; the backward difference
+#: reads only ~0.4 m/s after 0.5 s, below ``QUEUE_SPEED``, and reaches ``MOVING_SPEED`` only
+#: after ~2 s, so neither "standing" nor the flow veto sees the first 2 s of green.) Vehicles
+#: near a red line brake; they do not speed up.
+START_DV: float = 0.25
+START_MIN_SPEED: float = 0.3
 QUEUE_REACH_M: float = 8.0
 QUEUE_PAST_M: float = 1.5
 MOVING_SPEED: float = 2.0
@@ -99,6 +116,8 @@ class SignalEstimate:
     cross: np.ndarray
     flow: np.ndarray
     red: np.ndarray
+    #: [S] bool: a vehicle of the approach is pulling away from standstill (a veto, like flow).
+    starting: np.ndarray | None = None
 
     def red_lines(self) -> np.ndarray:
         return self.lines[self.red]
@@ -116,6 +135,16 @@ def _straight(history_xy: np.ndarray) -> np.ndarray:
     return ~known | (turn <= STRAIGHT_MAX_TURN_RAD)
 
 
+def step_speeds(history_xy: np.ndarray) -> np.ndarray:
+    """[N, H-1] speeds (m/s) of the last H-1 history steps (index 0 = the latest), NaN where the
+    history is missing; for H < 2, an [N, 0] array."""
+    h = np.asarray(history_xy, dtype=float)
+    if h.ndim != 3 or h.shape[1] < 2:
+        return np.zeros((len(h), 0))
+    d = h[:, :-1] - h[:, 1:]
+    return np.hypot(d[..., 0], d[..., 1]) / 0.5
+
+
 def infer_red_lights(map_index: MapIndex, obs: Observed, lines: np.ndarray | None = None) -> SignalEstimate:
     """Infer red for the TRAFFIC_LIGHT stop lines ``lines`` (default: all of the map's)."""
     frames = geo.stop_line_frames(map_index)
@@ -124,10 +153,20 @@ def infer_red_lights(map_index: MapIndex, obs: Observed, lines: np.ndarray | Non
     lines = np.asarray(lines, dtype=int)
     s = len(lines)
     queue, cross, flow = np.zeros(s, bool), np.zeros(s, bool), np.zeros(s, bool)
+    starting = np.zeros(s, bool)
     if s == 0 or len(obs.xy) == 0:
-        return SignalEstimate(lines, queue, cross, flow, np.zeros(s, bool))
+        return SignalEstimate(lines, queue, cross, flow, np.zeros(s, bool), starting)
     speed = np.asarray(obs.speed, dtype=float)
-    standing = np.isfinite(speed) & (speed < QUEUE_SPEED)
+    steps = step_speeds(obs.history_xy)
+    need = min(QUEUE_SETTLED_STEPS, steps.shape[1])
+    # NaN (missing history) compares False: an agent not seen for the last 1 s is not settled.
+    settled = (steps[:, :need] < QUEUE_SPEED).all(axis=1) if need else np.ones(len(speed), bool)
+    standing = np.isfinite(speed) & (speed < QUEUE_SPEED) & settled
+    if steps.shape[1] >= 2:
+        v1, v2 = steps[:, 0], steps[:, 1]
+        pulling_away = (v1 >= START_MIN_SPEED) & (v1 - v2 >= START_DV)
+    else:
+        pulling_away = np.zeros(len(speed), bool)
     moving = np.isfinite(speed) & (speed >= MOVING_SPEED)
     half_len = obs.size[:, 1] / 2
     heading = geo.unit(obs.yaw)
@@ -137,6 +176,9 @@ def infer_red_lights(map_index: MapIndex, obs: Observed, lines: np.ndarray | Non
         on_app = geo.approach_mask(frames, j, obs.xy, obs.yaw, reach_m=QUEUE_REACH_M, heading_cos=0.8,
                                    front_offset=half_len, past_m=QUEUE_PAST_M)
         queue[n] = bool((on_app & standing).any())
+        start_zone = geo.approach_mask(frames, j, obs.xy, obs.yaw, reach_m=QUEUE_REACH_M, heading_cos=0.8,
+                                       front_offset=half_len, past_m=FLOW_AFTER_M)
+        starting[n] = bool((start_zone & pulling_away).any())
         near_line = geo.approach_mask(frames, j, obs.xy, obs.yaw, reach_m=0.0, heading_cos=0.8,
                                       front_offset=half_len, past_m=FLOW_AFTER_M)
         front_s = frames.along(j, obs.xy + half_len[:, None] * heading)
@@ -146,5 +188,5 @@ def infer_red_lights(map_index: MapIndex, obs: Observed, lines: np.ndarray | Non
             in_j = shapely.intersects(segs[jn], obs.boxes)
             across = np.abs(heading @ frames.direction[j]) <= CROSS_MAX_COS
             cross[n] = bool((in_j & moving & across & straight).any())
-    red = (queue | cross) & ~flow
-    return SignalEstimate(lines, queue, cross, flow, red)
+    red = (queue | cross) & ~flow & ~starting
+    return SignalEstimate(lines, queue, cross, flow, red, starting)

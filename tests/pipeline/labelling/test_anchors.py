@@ -48,6 +48,29 @@ def test_greedy_cover_hand_case():
     assert greedy_cover(covers) == [1, 3]
 
 
+def test_greedy_cover_with_pinned_first_candidate():
+    # Pinning 0 covers {0, 1}; the greedy then needs 2 for {2} (tie 1/2/3 -> lowest covering 2
+    # uncovered... 2 covers {1,2} of which only 2 is uncovered, 3 is not within 1 of 2) and 3 for {10, 11}.
+    pos = np.array([0.0, 1.0, 2.0, 10.0, 11.0])
+    covers = np.abs(pos[:, None] - pos[None, :]) <= 1.0
+    assert greedy_cover(covers, initial=1) == [0, 3, 1]
+
+
+def test_standstill_anchor_is_pinned_and_the_cover_still_holds():
+    fut = _futures(400)
+    fut[:150] = 0.3 * fut[:150] / np.maximum(np.abs(fut[:150]).max(axis=(1, 2), keepdims=True), 1e-6)  # creeping
+    aset = cover_exactly_k(fut, 40, seed=3)
+    assert np.all(aset.anchors[0] == 0.0)
+    assert aset.anchors.shape == (40, 12, 2)
+    nearest = max_l2_distance(fut, aset.anchors).min(axis=1)
+    assert nearest.max() <= aset.epsilon + 1e-4
+    # A standing-still agent's ground-truth class is the standstill anchor, at distance 0.
+    gt, d = closest_anchor(np.zeros((1, 12, 2), np.float32), aset.anchors)
+    assert gt[0] == 0 and d[0] == 0.0
+    plain = cover_exactly_k(fut, 40, seed=3, standstill=False)
+    assert not np.any(np.all(plain.anchors == 0.0, axis=(1, 2)))
+
+
 @pytest.mark.parametrize("k", [1, 7, 40, 120])
 def test_set_cover_gives_exactly_k_and_covers_every_future(k):
     fut = _futures(400)
