@@ -16,10 +16,11 @@ import hashlib
 import json
 import os
 import re
-import tempfile
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
+
+from pipeline.atomic import atomic_write_bytes
 
 STATUSES = ("pending", "failed", "approved", "rejected")
 CANDIDATE_SCHEMA = 1
@@ -34,18 +35,6 @@ def slugify(text: str, n: int = 40) -> str:
     return s[:n].rstrip("_") or "rule"
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 class CandidateError(RuntimeError):
@@ -107,8 +96,8 @@ class CandidateStore:
         c.updated_at = utc_now()
         d = self.dir(c.id)
         # Code first, then the record that points at it: a crash leaves the old record valid.
-        atomic_write(d / "candidate.py", c.code.encode())
-        atomic_write(d / "candidate.json", (json.dumps(asdict(c), indent=1) + "\n").encode())
+        atomic_write_bytes(d / "candidate.py", c.code.encode())
+        atomic_write_bytes(d / "candidate.json", (json.dumps(asdict(c), indent=1) + "\n").encode())
         return d
 
     def load(self, cid: str) -> Candidate:

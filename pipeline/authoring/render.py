@@ -46,7 +46,7 @@ def render_trial_png(ctx, compliant: np.ndarray, path: Path, title: str = "",
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.authoring.candidates import atomic_write
+    from pipeline.atomic import atomic_write_bytes
 
     pts = np.concatenate([ctx.anchors_global.reshape(-1, 2), ctx.agent.xy[None, :2]])
     lo, hi = pts.min(0) - margin_m, pts.max(0) + margin_m
@@ -82,7 +82,7 @@ def render_trial_png(ctx, compliant: np.ndarray, path: Path, title: str = "",
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     plt.close(fig)
-    atomic_write(Path(path), buf.getvalue())
+    atomic_write_bytes(Path(path), buf.getvalue())
     return Path(path)
 
 

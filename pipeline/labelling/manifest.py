@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import platform
-import uuid
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 
+from pipeline.atomic import atomic_write_bytes, atomic_write_json, tmp_path_for  # noqa: F401 (re-exported)
 from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION
 
 
@@ -74,24 +73,6 @@ def dataset_id(identity: dict, anchors_sha: str, rules: list[tuple[str, str]], r
     )[:12]
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-
-
-def atomic_write_json(path: Path, obj) -> None:
-    atomic_write_bytes(path, json.dumps(obj, indent=2, sort_keys=True).encode())
-
-
-def tmp_path_for(path: Path) -> Path:
-    """A hidden sibling temp name (pyarrow and DuckDB globs skip dot-files)."""
-    return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
 
 
 def library_versions() -> dict:

@@ -26,10 +26,8 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
-import os
 import re
 import sys
-import tempfile
 import tomllib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -38,6 +36,7 @@ from types import ModuleType
 
 import numpy as np
 
+from pipeline.atomic import atomic_write_bytes
 from pipeline.rulekit.api import RuleContext
 
 #: The repository's ``rules/`` directory (editable install / source checkout).
@@ -251,17 +250,6 @@ def dumps_toml(meta: Mapping) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_rule(rules_dir: Path, rule_id: str, code: str | bytes, meta: Mapping) -> Path:
@@ -294,7 +282,7 @@ def write_rule(rules_dir: Path, rule_id: str, code: str | bytes, meta: Mapping) 
         | {k: v for k, v in prov.items() if k not in (*REQUIRED_PROVENANCE, "model", "candidate_id")},
     }
     py_path = rules_dir / f"{rule_id}.py"
-    _atomic_write_bytes(py_path, data)
-    _atomic_write_bytes(rules_dir / f"{rule_id}.toml", dumps_toml(full).encode("utf-8"))
+    atomic_write_bytes(py_path, data)
+    atomic_write_bytes(rules_dir / f"{rule_id}.toml", dumps_toml(full).encode("utf-8"))
     sys.modules.pop(f"shift_rules.{rule_id}", None)
     return py_path
