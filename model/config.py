@@ -93,6 +93,8 @@ class ModelConfig:
     w_sngp: float = 0.1  # test-time weight of the GP variance in the logit noise
     w_het: float = 0.2  # test-time weight of the heteroscedastic variance
     gp_ridge: float = 1.0  # initial precision ridge·I of the uninformed GP prior
+    gp_amplitude: float = 1.0  # GP output scale a: kernel a²·k (model.heads.gp; reference ≈ √(D/2))
+    state_norm: bool = False  # standardise the agent state before the trunk's hidden layer
 
     @property
     def head(self) -> str:
@@ -148,6 +150,9 @@ class EvalConfig:
     role: str = "test"
     n_qualitative: int = 4  # BEV figures written per evaluation
     top_anchors: int = 5  # anchors drawn per model in the BEV figure
+    # post-hoc calibration fitted on the validation role and applied to every model alike:
+    # "none" | "temperature" (model.calibration; rankings unchanged, NLL/ECE recalibrated)
+    calibrate: str = "none"
 
 
 @dataclass
@@ -170,6 +175,8 @@ class Config:
             )
         if self.stage1.mode not in ("unified", "chained"):
             raise ConfigError(f"stage1.mode must be 'unified' or 'chained', got {self.stage1.mode!r}")
+        if self.eval.calibrate not in ("none", "temperature"):
+            raise ConfigError(f"eval.calibrate must be 'none' or 'temperature', got {self.eval.calibrate!r}")
         if not self.stage1.rule_sets and self.model.uses_prior:
             raise ConfigError(f"model {self.model.name} needs a rule prior but stage1.rule_sets is empty")
         for key in ("train_city", "test_city"):

@@ -5,7 +5,11 @@
 of the artifacts for the violation rates; OOD = a sample from the city the model was *not*
 trained on, when it was trained on one) and writes `eval/`:
 
-- metrics.json: all metrics, the sample count, latency and throughput;
+- metrics.json: all metrics, the sample count, latency and throughput; with
+  ``eval.calibrate="temperature"`` the NLL/ECE/entropy columns are those of the predictive
+  distribution after post-hoc temperature scaling (``model.calibration``, T fitted on the
+  validation role, recorded as ``posthoc_temperature``), and ``NLL_raw`` / ``ECE_raw`` keep
+  the uncalibrated values;
 - reliability.png: accuracy vs confidence of the top-1 anchor (15 bins);
 - bev_<sample_idx>.png: raster, ground truth, top anchors of the prior (stage-1 rule
   compliance, when the run has a prior) and of the posterior, uncertainty shading.
@@ -98,6 +102,25 @@ def _prior_model(cfg: Config, run_dir: Path, num_anchors: int, device: torch.dev
     return model.to(device).eval()
 
 
+@torch.no_grad()
+def validation_log_probs(ctx: Context, model: nn.Module, cfg: Config) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(log p [N, K], gt_class [N])`` of the model's predictive distribution on the validation
+    role (the training city, as in training), for post-hoc calibration."""
+    from model.data import ArtifactDataset
+
+    ds = ArtifactDataset(cfg.data.artifacts, "val", city=cfg.data.train_city or None, fraction=1.0,
+                         seed=cfg.run.seed)
+    if len(ds) == 0:
+        raise TrainingError(f"eval.calibrate={cfg.eval.calibrate!r} needs validation samples, but the val "
+                            f"role of {cfg.data.artifacts} is empty; use --set eval.calibrate=none")
+    lps, ys = [], []
+    for batch in eval_loader(ctx, ds):
+        b = batch.to(ctx.device)
+        lps.append(torch.log_softmax(model(b, task="multiclass").logits.float(), -1).cpu())
+        ys.append(b.gt_class.cpu())
+    return torch.cat(lps), torch.cat(ys)
+
+
 def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int | None = None,
                  device: str | None = None, artifacts: str | None = None) -> dict[str, Any]:
     """Evaluate the selected model of `run_dir`; returns (and writes) eval/metrics.json."""
@@ -124,6 +147,13 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
     anchors = ds.anchors
     model = load_trained(cfg, run_dir, dev, anchors.shape[0])
     suite = MetricSuite(anchors, rule_names=rule_names)
+    temperature = 1.0
+    raw_suite = None
+    if cfg.eval.calibrate == "temperature":
+        from model.calibration import fit_temperature
+
+        temperature = fit_temperature(*validation_log_probs(ctx, model, cfg))
+        raw_suite = MetricSuite(anchors)
     out_dir = run_dir / "eval"
     picks = set(choose_samples(len(ds), n_q))
     kept: list[tuple[int, dict[str, Any]]] = []
@@ -134,6 +164,10 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
             first_batch = first_batch or batch
             b = batch.to(dev)
             out = model(b, task="multiclass")
+            if raw_suite is not None:
+                raw_suite.update(out.probs.float(), b.future, b.gt_class)
+                probs = torch.softmax(torch.log_softmax(out.logits.float(), -1) / temperature, -1)
+                out = type(out)(out.logits, probs, out.epistemic, out.aleatoric, out.details)
             if cfg.data.train_city:
                 ood = b.city_is_boston != (cfg.data.train_city == "boston")
             else:
@@ -150,6 +184,10 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
                             **{k: v[j:j + 1] for k, v in batch.__dict__.items()})}))
             pos += len(b)
     metrics = suite.compute()
+    metrics["posthoc_temperature"] = temperature
+    if raw_suite is not None:
+        raw = raw_suite.compute()
+        metrics["NLL_raw"], metrics["ECE_raw"] = raw["NLL"], raw["ECE"]
     metrics["n_samples"] = pos
     metrics.update(measure_latency(model, first_batch, dev))
     reliability_diagram(suite.ece.reliability(), out_dir / "reliability.png",

@@ -50,9 +50,15 @@ class FeatureExtractor(nn.Module):
         state_dim: int = 3,
         backbone_kwargs: dict[str, Any] | None = None,
         spectral_norm: SpectralNormConfig | None = None,
+        state_norm: bool = False,
     ):
         super().__init__()
         self.backbone = build_backbone(backbone_name, **(backbone_kwargs or {}))
+        # Raw state (m/s, m/s^2, rad/s) spans 0..15 against O(1) pooled image features: fast
+        # agents then drive most hidden ReLUs negative (dead features, near-uniform predictions).
+        # state_norm standardises it with batch statistics (running stats at eval; no affine
+        # parameters, so no extra weights for the prior to bind).
+        self.state_norm: nn.Module = nn.BatchNorm1d(state_dim, affine=False) if state_norm else nn.Identity()
         self.hidden = nn.Linear(self.backbone.out_dim + state_dim, hidden_dim, bias=False)
         self.act = nn.ReLU()
         self.out_dim = hidden_dim
@@ -61,7 +67,8 @@ class FeatureExtractor(nn.Module):
 
     def forward(self, image: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         pooled = self.backbone(image)
-        return self.act(self.hidden(torch.cat([pooled, state.to(pooled.dtype)], dim=1)))
+        state = self.state_norm(state.to(pooled.dtype))
+        return self.act(self.hidden(torch.cat([pooled, state], dim=1)))
 
 
 class AnchorClassifier(nn.Module):
@@ -89,6 +96,7 @@ class AnchorClassifier(nn.Module):
         head_kwargs: dict[str, Any] | None = None,
         backbone_kwargs: dict[str, Any] | None = None,
         sn_config: SpectralNormConfig | None = None,
+        state_norm: bool = False,
     ):
         super().__init__()
         if sn_config is None and sn_bound is not None:
@@ -98,8 +106,10 @@ class AnchorClassifier(nn.Module):
             "num_classes": num_classes, "state_dim": state_dim,
             "head_kwargs": dict(head_kwargs or {}), "backbone_kwargs": dict(backbone_kwargs or {}),
             "spectral_norm": None if sn_config is None else dict(sn_config.__dict__),
+            "state_norm": state_norm,
         }
-        self.feature_extractor = FeatureExtractor(backbone_name, hidden_dim, state_dim, backbone_kwargs, sn_config)
+        self.feature_extractor = FeatureExtractor(backbone_name, hidden_dim, state_dim, backbone_kwargs, sn_config,
+                                                  state_norm=state_norm)
         self.head: Head = build_head(head, in_dim=hidden_dim, num_classes=num_classes, **(head_kwargs or {}))
         self.num_classes = num_classes
 

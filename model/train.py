@@ -177,14 +177,14 @@ def build_model(cfg: Config, num_anchors: int, state_dim: int = 3) -> nn.Module:
     m = cfg.model
     head_kwargs: dict[str, Any] = {}
     if m.head in ("sngp", "hetsngp"):
-        head_kwargs.update(num_features=m.rff_dim, ridge=m.gp_ridge)
+        head_kwargs.update(num_features=m.rff_dim, ridge=m.gp_ridge, amplitude=m.gp_amplitude)
     if m.head == "hetsngp":
         head_kwargs.update(num_factors=m.num_factors, train_mc_samples=m.train_mc_samples,
                            test_mc_samples=m.test_mc_samples, sngp_var_weight=m.w_sngp,
                            het_var_weight=m.w_het)
     return AnchorClassifier(m.backbone, hidden_dim=m.hidden_dim, head=m.head,
                             num_classes=num_anchors, sn_bound=m.spec_norm_bound,
-                            state_dim=state_dim, head_kwargs=head_kwargs)
+                            state_dim=state_dim, head_kwargs=head_kwargs, state_norm=m.state_norm)
 
 
 def unwrap(model: nn.Module) -> nn.Module:
@@ -616,7 +616,7 @@ def run_stage2(cfg: Config, out_dir: Path, prior_path: Path | None = None, *,
 def model_cfg_mismatch(prior, cfg: Config) -> str:
     """'' if the prior's architecture matches cfg.model, else the first differing key."""
     want = cfg.to_dict()["model"]
-    for key in ("backbone", "hidden_dim", "rff_dim", "num_factors"):
+    for key in ("backbone", "hidden_dim", "rff_dim", "num_factors", "gp_amplitude", "state_norm"):
         if key in prior.config and prior.config[key] != want[key]:
             return f"model.{key}: prior {prior.config[key]!r}, now {want[key]!r}"
     return ""

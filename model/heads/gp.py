@@ -8,6 +8,12 @@ Feature map (paper app. A, Rahimi & Recht):
     features, ``rff_init="orf"``), ``b ~ U[0, 2 pi)``, both fixed (buffers), and
     ``s = sqrt(2/D)`` (``scale_features=True``, the paper's scaling) so that
     ``phi(x)^T phi(x') -> exp(-||z - z'||^2 / 2)``, the RBF kernel with this lengthscale.
+    ``amplitude`` a (default 1) multiplies ``s``: the kernel becomes ``a^2 exp(-||z - z'||^2/2)``,
+    the GP's output scale (prior logit std a under ``beta ~ N(0, I)``, ridge 1). It matters for
+    training speed as much as for the prior: with ``||phi|| = a`` one SGD step on ``beta`` moves
+    a logit by ``lr * a^2 * (p - y)``, so at a = 1 (``||phi|| = 1``) the logits of 415 classes
+    grow far more slowly than a softmax head's and the het noise of HetSNGP, not its mean, ends
+    up carrying the prediction. The reference's unscaled features amount to ``a^2 = D/2``.
 
     Deviations from the reference, on purpose: the reference uses no ``sqrt(2/D)`` (its Gram
     matrix is ``(D/2) k``, which makes the ridge prior 2/D times weaker than the paper's
@@ -91,6 +97,7 @@ class RandomFeatureGP(nn.Module):
         scale_features: bool = True,
         rff_init: Literal["gaussian", "orf"] = "gaussian",
         ridge: float = 1.0,
+        amplitude: float = 1.0,
         precision_weight: PrecisionWeight = "max",
         beta_init_std: float = 0.01,
         auto_update_precision: bool = True,
@@ -100,7 +107,10 @@ class RandomFeatureGP(nn.Module):
             raise ValueError(f"precision_weight must be 'max', 'mean' or 'gaussian', got {precision_weight!r}")
         self.in_dim, self.num_classes, self.num_features = in_dim, num_classes, num_features
         self.lengthscale = float(lengthscale) if lengthscale is not None else 0.3125 * math.sqrt(in_dim)
-        self.feature_scale = math.sqrt(2.0 / num_features) if scale_features else 1.0
+        if amplitude <= 0:
+            raise ValueError(f"amplitude must be > 0, got {amplitude}")
+        self.amplitude = float(amplitude)
+        self.feature_scale = amplitude * (math.sqrt(2.0 / num_features) if scale_features else 1.0)
         self.precision_weight = precision_weight
         self.auto_update_precision = auto_update_precision
         self.norm: nn.Module = nn.LayerNorm(in_dim) if normalize_input else nn.Identity()

@@ -66,3 +66,16 @@ def test_schema_version_matches_the_contract_document():
     doc = (Path(__file__).resolve().parents[2] / "ARTIFACTS.md").read_text()
     m = re.search(r"schema version (\d+)", doc)
     assert m and int(m.group(1)) == ARTIFACT_SCHEMA_VERSION
+
+
+def test_state_norm_standardises_the_state_before_the_trunk():
+    """With state_norm the trunk sees the state standardised by batch statistics (train mode),
+    so rescaling the physical units of the state leaves the features unchanged."""
+    from model.network import FeatureExtractor
+
+    torch.manual_seed(0)
+    fe = FeatureExtractor("resnet-micro", 16, state_dim=3, state_norm=True).train()
+    img, state = torch.rand(8, 3, 32, 32), torch.randn(8, 3) * torch.tensor([5.0, 1.0, 0.1])
+    torch.testing.assert_close(fe(img, state), fe(img, 10.0 * state + 3.0), rtol=1e-4, atol=1e-4)
+    plain = FeatureExtractor("resnet-micro", 16, state_dim=3).train()
+    assert isinstance(plain.state_norm, torch.nn.Identity)

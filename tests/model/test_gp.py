@@ -196,3 +196,28 @@ def test_mc_predictive_matches_quadrature_and_mean_field_approximates_it():
     assert np.abs(_np(mf(h).probs[:, 0]) - ref).max() < 0.05  # the probit approximation
     np.testing.assert_allclose(_np(out.epistemic), var, atol=1e-12)
     assert (_np(out.details["mutual_information"]) > -1e-9).all()
+
+
+def test_amplitude_scales_the_kernel_and_the_prior_variance():
+    """amplitude a: phi_a = a phi_1 (same W, b), so the kernel is a^2 k and, with no data and
+    ridge 1, the GP variance phi^T phi is a^2 times as large; one SGD step on beta moves the
+    logit of its own input by lr * a^2 * ||phi_1||^2 * (p - y)."""
+    torch.manual_seed(0)
+    g1 = RandomFeatureGP(8, 3, num_features=512)
+    torch.manual_seed(0)
+    g4 = RandomFeatureGP(8, 3, num_features=512, amplitude=4.0)
+    h = torch.randn(5, 8)
+    phi1, phi4 = g1.features(h).detach(), g4.features(h).detach()
+    torch.testing.assert_close(phi4, 4.0 * phi1)
+    torch.testing.assert_close(g4.variance(phi4), 16.0 * g1.variance(phi1))
+    for gp, a in ((g1, 1.0), (g4, 4.0)):
+        gp.beta.weight.data.zero_()
+        loss = torch.nn.functional.cross_entropy(gp(h[:1])[1], torch.tensor([0]))
+        loss.backward()
+        with torch.no_grad():
+            gp.beta.weight -= 0.1 * gp.beta.weight.grad
+            step = gp(h[:1])[1][0, 0]
+        expected = 0.1 * a**2 * float(phi1[0].square().sum()) * (1 - 1 / 3)
+        assert float(step) == pytest.approx(expected, rel=1e-5)
+    with pytest.raises(ValueError, match="amplitude"):
+        RandomFeatureGP(8, 3, amplitude=0.0)

@@ -103,3 +103,27 @@ def test_the_trained_model_is_evaluated_with_the_stage2_temperature(tiny_artifac
     cfg = cfg_for(tiny_artifacts, "model.name=shift-norules", "stage2.epochs=1", "stage2.temperature=1.7")
     run_full(cfg, tmp_path / "r")
     assert load_trained(cfg, tmp_path / "r", torch.device("cpu"), num_anchors=6).head.temperature == 1.7
+
+
+def test_posthoc_temperature_is_fitted_on_validation_and_keeps_rankings(tiny_artifacts, tmp_path):
+    from model.calibration import fit_temperature
+    from model.evaluate import validation_log_probs
+    from model.runtime import DistInfo
+    from model.train import Context
+
+    cfg = cfg_for(tiny_artifacts, "model.name=sngp", "eval.calibrate=temperature", "eval.n_qualitative=0")
+    run = tmp_path / "run"
+    run_full(cfg, run)
+    cal = evaluate_run(run)
+    model = load_trained(cfg, run, torch.device("cpu"), num_anchors=6)
+    ctx = Context(cfg, torch.device("cpu"), DistInfo(), None, False)
+    assert cal["posthoc_temperature"] == pytest.approx(fit_temperature(*validation_log_probs(ctx, model, cfg)))
+    # the same run evaluated without calibration: same rankings, its NLL/ECE are the raw ones
+    conf = json.loads((run / "config.json").read_text())
+    conf["eval"]["calibrate"] = "none"
+    (run / "config.json").write_text(json.dumps(conf))
+    raw = evaluate_run(run)
+    assert raw["posthoc_temperature"] == 1.0 and "NLL_raw" not in raw
+    for key in ("minADE_1", "minADE_5", "minFDE_1", "RNK", "viol_top1/all"):
+        assert cal[key] == pytest.approx(raw[key])
+    assert cal["NLL_raw"] == pytest.approx(raw["NLL"]) and cal["ECE_raw"] == pytest.approx(raw["ECE"])
