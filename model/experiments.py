@@ -118,12 +118,22 @@ def _cell(values: Sequence[float]) -> str:
     return f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
+def _calibration_note(results: dict[str, list[dict[str, Any]]]) -> str:
+    """Say so when NLL/ECE were computed after a validation-fitted temperature (model.calibration)."""
+    temps = [m["posthoc_temperature"] for runs in results.values() for m in runs if "posthoc_temperature" in m]
+    if not temps:
+        return ""
+    return (f" NLL and ECE after a post-hoc temperature fitted on validation NLL for every model alike "
+            f"(T in [{min(temps):.2f}, {max(temps):.2f}]; uncalibrated values are NLL_raw / ECE_raw in "
+            "results.json); rankings, hence minADE/minFDE/RNK, are unaffected.")
+
+
 def format_table(protocol: Protocol, results: dict[str, list[dict[str, Any]]], seeds: Sequence[int]) -> str:
     """Markdown table (mean ± std over seeds) shaped like the paper's."""
     cols = list(protocol.metrics)
     lines = [f"### {protocol.title}", "",
              f"mean ± sample std over {len(seeds)} seed(s) ({', '.join(map(str, seeds))}); lower is "
-             "better except AUROC.", ""]
+             "better except AUROC." + _calibration_note(results), ""]
     if protocol.layout == "pivot":
         groups = list(dict.fromkeys(r.group for r in protocol.rows))
         labels = list(dict.fromkeys(r.label for r in protocol.rows))
