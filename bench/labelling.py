@@ -23,6 +23,7 @@ import numpy as np
 import shapely
 
 ROOT = Path(__file__).resolve().parents[1]
+VERSION = "v1.0-mini"  # devkit version of the benchmarked world (--version)
 
 
 def reference_loop_labels(ctx) -> np.ndarray:
@@ -89,8 +90,8 @@ def bench_rules(dataroot: str, n_samples: int, k: int) -> dict:
     from pipeline.rulekit.execute import label_sample
     from pipeline.rulekit.loader import DEFAULT_RULES_DIR, load_rules
 
-    nusc, helper = load_devkit(dataroot, "v1.0-mini")
-    tab, _ = collect_samples(nusc, helper, dataroot, "v1.0-mini", seed=0)
+    nusc, helper = load_devkit(dataroot, VERSION)
+    tab, _ = collect_samples(nusc, helper, dataroot, VERSION, seed=0)
     train = tab.future[tab.role_array() == "train"]
     anchors = cover_exactly_k(train, min(k, len(np.unique(train.reshape(len(train), -1), axis=0)))).anchors.astype(np.float64)
     rng = np.random.default_rng(0)
@@ -135,7 +136,7 @@ def bench_rasters(dataroot: str, n_samples: int, reps: int) -> dict:
     spec = importlib.util.spec_from_file_location("bench_raster", Path(__file__).with_name("raster.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return mod.bench(dataroot, "v1.0-mini", n_samples, reps)
+    return mod.bench(dataroot, VERSION, n_samples, reps)
 
 
 def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray) -> dict:
@@ -153,7 +154,7 @@ def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray) -> 
         for rep in range(reps):
             for w in (1, 2):
                 out = tmp / f"w{w}-{rep}"
-                cfg = BuildConfig(dataroot=dataroot, version="v1.0-mini", out=str(out), rules_dir=str(ROOT / "rules"),
+                cfg = BuildConfig(dataroot=dataroot, version=VERSION, out=str(out), rules_dir=str(ROOT / "rules"),
                                   raster="cpu", anchors_pkl=str(pkl), workers=w, limit=limit, chunk_size=32, quiet=True)
                 r = build(cfg)
                 res[w].append(r.timings["labels"] + r.timings["rasters"])
@@ -165,6 +166,7 @@ def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray) -> 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--version", default="v1.0-mini", help="devkit version of --dataroot")
     ap.add_argument("--dataroot", default=str(ROOT / "data" / "worlds" / "mini"))
     ap.add_argument("--samples", type=int, default=60, help="samples for the per-sample timings")
     ap.add_argument("--limit", type=int, default=60, help="tokens per split for the worker-scaling builds")
@@ -172,6 +174,8 @@ def main() -> None:
     ap.add_argument("--k", type=int, default=415)
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "labelling.md"))
     args = ap.parse_args()
+    global VERSION
+    VERSION = args.version
 
     rules = bench_rules(args.dataroot, args.samples, args.k)
     rasters = bench_rasters(args.dataroot, min(args.samples, 30), args.reps)
