@@ -63,6 +63,30 @@ class Head(nn.Module):
         return None
 
 
+class GPHead(Head):
+    """A head whose logits come from a random-feature GP layer ``self.gp_layer`` (SNGP, HetSNGP):
+    the Laplace precision bookkeeping shared by both."""
+
+    gp_layer: nn.Module
+
+    @property
+    def gp(self):  # -> RandomFeatureGP
+        return self.gp_layer
+
+    def reset_precision(self) -> None:
+        self.gp_layer.reset_precision()
+
+    def update_precision(self, h: torch.Tensor, probs: torch.Tensor | None = None, task: Task = "multiclass") -> None:
+        with torch.no_grad():
+            phi, mu = self.gp_layer(h)
+            self.gp_layer.update_precision(phi, map_probs(mu, task) if probs is None else probs, task)
+
+
+def map_probs(mu: torch.Tensor, task: str) -> torch.Tensor:
+    """Probabilities of the MAP logits ``mu`` [B, K]: softmax (multiclass) or per-anchor sigmoid."""
+    return torch.softmax(mu, -1) if task == "multiclass" else torch.sigmoid(mu)
+
+
 HEADS: dict[str, type[Head]] = {}
 
 

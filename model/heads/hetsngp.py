@@ -43,13 +43,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from model.api import ModelOutput
-from model.heads.base import Head, Task, check_task, entropy, register_head
+from model.heads.base import GPHead, Task, check_task, entropy, map_probs, register_head
 from model.heads.gp import RandomFeatureGP
-from model.heads.sngp import _map_probs
 
 
 @register_head("hetsngp")
-class HetSNGPHead(Head):
+class HetSNGPHead(GPHead):
     """Args: ``num_factors`` R (10), ``temperature`` tau (1.0; the paper uses 1.25 in stage 2),
     ``train_mc_samples`` (100), ``test_mc_samples`` (1000), ``sngp_var_weight`` (0.1),
     ``het_var_weight`` (0.2), ``min_scale`` (1e-3); the rest go to :class:`RandomFeatureGP`."""
@@ -79,18 +78,6 @@ class HetSNGPHead(Head):
         self.train_mc_samples, self.test_mc_samples = train_mc_samples, test_mc_samples
         self.sngp_var_weight, self.het_var_weight = sngp_var_weight, het_var_weight
 
-    @property
-    def gp(self) -> RandomFeatureGP:
-        return self.gp_layer
-
-    def reset_precision(self) -> None:
-        self.gp_layer.reset_precision()
-
-    def update_precision(self, h: torch.Tensor, probs: torch.Tensor | None = None, task: Task = "multiclass") -> None:
-        with torch.no_grad():
-            phi, mu = self.gp_layer(h)
-            self.gp_layer.update_precision(phi, _map_probs(mu, task) if probs is None else probs, task)
-
     def noise_parameters(self, h: torch.Tensor):
         """``(phi [B,D], mu [B,K], V [B,K,R] or None, diag [B,K], gp_var [B] or None)`` for the
         current mode (train: ``diag = d``; eval: the edward2 mixture)."""
@@ -117,7 +104,7 @@ class HetSNGPHead(Head):
         check_task(task)
         phi, mu, v, diag, var = self.noise_parameters(h)
         if self.training and self.gp_layer.auto_update_precision:
-            self.gp_layer.update_precision(phi.detach(), _map_probs(mu.detach(), task), task)
+            self.gp_layer.update_precision(phi.detach(), map_probs(mu.detach(), task), task)
         s = num_samples or (self.train_mc_samples if self.training else self.test_mc_samples)
         u = self.sample_utilities(mu, v, diag, s) / self.temperature
         epistemic = torch.zeros_like(mu[:, 0]) if var is None else var

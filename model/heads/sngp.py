@@ -33,16 +33,20 @@ import torch
 import torch.nn.functional as F
 
 from model.api import ModelOutput
-from model.heads.base import Head, Task, binary_entropy, check_task, entropy, register_head
+from model.heads.base import (
+    GPHead,
+    Task,
+    binary_entropy,
+    check_task,
+    entropy,
+    map_probs,
+    register_head,
+)
 from model.heads.gp import RandomFeatureGP
 
 
-def _map_probs(mu: torch.Tensor, task: str) -> torch.Tensor:
-    return torch.softmax(mu, -1) if task == "multiclass" else torch.sigmoid(mu)
-
-
 @register_head("sngp")
-class SNGPHead(Head):
+class SNGPHead(GPHead):
     """Args: ``num_features`` D (1024), ``lengthscale``, ``normalize_input``, ``scale_features``,
     ``rff_init``, ``ridge``, ``precision_weight``, ``auto_update_precision`` (see ``gp.py``),
     ``mean_field_factor`` (pi/8), ``predictive`` ("mean_field" | "mc" | "map"), ``mc_samples``,
@@ -67,24 +71,12 @@ class SNGPHead(Head):
         self.mean_field_factor, self.predictive = mean_field_factor, predictive
         self.mc_samples, self.temperature = mc_samples, temperature
 
-    @property
-    def gp(self) -> RandomFeatureGP:
-        return self.gp_layer
-
-    def reset_precision(self) -> None:
-        self.gp_layer.reset_precision()
-
-    def update_precision(self, h: torch.Tensor, probs: torch.Tensor | None = None, task: Task = "multiclass") -> None:
-        with torch.no_grad():
-            phi, mu = self.gp_layer(h)
-            self.gp_layer.update_precision(phi, _map_probs(mu, task) if probs is None else probs, task)
-
     def forward(self, h: torch.Tensor, task: Task = "multiclass") -> ModelOutput:
         check_task(task)
         phi, mu = self.gp_layer(h)
         if self.training:
             if self.gp_layer.auto_update_precision:
-                self.gp_layer.update_precision(phi.detach(), _map_probs(mu.detach(), task), task)
+                self.gp_layer.update_precision(phi.detach(), map_probs(mu.detach(), task), task)
             return self._output(mu, task, torch.zeros_like(mu[:, 0]))
         var = self.gp_layer.variance(phi)
         t = self.temperature

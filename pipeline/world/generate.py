@@ -18,19 +18,9 @@ from pathlib import Path
 from pipeline.world import GENERATOR_VERSION, SIDE_DIR
 from pipeline.world.cities import LOCATIONS, build_map
 from pipeline.world.presets import PRESETS, Preset, get_preset
-from pipeline.world.tables import MAP_HASHES, global_tables, scene_tables, tok
+from pipeline.world.tables import MAP_HASHES, SCENE_TABLES, global_tables, scene_tables, tok
 from pipeline.world.traffic import SimConfig, simulate_scene
 
-SCENE_TABLES = (
-    "log",
-    "scene",
-    "sample",
-    "sample_data",
-    "ego_pose",
-    "calibrated_sensor",
-    "instance",
-    "sample_annotation",
-)
 MANDATORY_TABLES = (
     "category",
     "attribute",

@@ -97,6 +97,10 @@ def global_tables(preset: Preset, logs_by_location: dict[str, list[str]]) -> dic
     }
 
 
+#: The tables written per scene (the rest are global: category, attribute, visibility, sensor, map).
+SCENE_TABLES = ("log", "scene", "sample", "sample_data", "ego_pose", "calibrated_sensor", "instance", "sample_annotation")
+
+
 def scene_tables(spec: SceneSpec, scene_idx: int, sim: dict, preset: Preset, seed: int) -> dict:
     """Records of one scene: tables, prediction tokens, violations, signal phases, stats."""
     key = (seed, spec.name)
@@ -108,19 +112,7 @@ def scene_tables(spec: SceneSpec, scene_idx: int, sim: dict, preset: Preset, see
     t0 = BASE_TIMESTAMP_US + scene_idx * 3_600_000_000
     sample_tokens = [tok("sample", *key, i) for i in range(n)]
     stamps = [t0 + i * SAMPLE_PERIOD_US for i in range(n)]
-    out: dict[str, list] = {
-        k: []
-        for k in (
-            "log",
-            "scene",
-            "sample",
-            "sample_data",
-            "ego_pose",
-            "calibrated_sensor",
-            "instance",
-            "sample_annotation",
-        )
-    }
+    out: dict[str, list] = {k: [] for k in SCENE_TABLES}
     out["log"].append(
         {
             "token": log_token,
