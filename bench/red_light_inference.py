@@ -26,6 +26,7 @@ import shapely
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pipeline.atomic import atomic_write_bytes  # noqa: E402
 from pipeline.rulekit import geometry as geo  # noqa: E402
 from pipeline.rulekit import signals  # noqa: E402
 
@@ -135,10 +136,7 @@ def main() -> None:
     lines += ["", "Inference: `pipeline/rulekit/signals.py` (a queue stationary for 1 s at the line or straight cross traffic "
               "in the junction → red, unless our approach is flowing or pulling away from the line). No evidence → not red, so "
               "recall is bounded by how often an approach has anything to observe.", ""]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines))
-    tmp.replace(args.out)
+    atomic_write_bytes(args.out, "\n".join(lines).encode())
     print("\n".join(lines))
 
 

@@ -42,6 +42,7 @@ import shapely
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from pipeline.atomic import atomic_write_bytes  # noqa: E402
 from pipeline.rulekit import geometry as geo  # noqa: E402
 from pipeline.rulekit import signals  # noqa: E402
 
@@ -393,10 +394,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "rule_quality.md")
     args = ap.parse_args()
     lines = evaluate(args)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = args.out.with_suffix(".md.tmp")
-    tmp.write_text("\n".join(lines))
-    tmp.replace(args.out)
+    atomic_write_bytes(args.out, "\n".join(lines).encode())
     print("\n".join(lines))
 
 

@@ -65,6 +65,7 @@ from pipeline.labelling.schema import (
     labels_part_path,
     raster_file_name,
 )
+from pipeline.progress import counting_progress
 
 DEFAULT_CHUNK_SIZE = 64
 
@@ -624,19 +625,8 @@ def build(cfg: BuildConfig) -> BuildResult:
     t0 = time.perf_counter()
     task_times = {"t_raster": 0.0, "t_labels": 0.0}
     if pending:
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
 
-        with Progress(
-            TextColumn("labelling"), BarColumn(), MofNCompleteColumn(), TextColumn("samples"),
-            TimeElapsedColumn(), TimeRemainingColumn(), disable=cfg.quiet,
-        ) as prog:
+        with counting_progress("samples", enabled=not cfg.quiet) as prog:
             task = prog.add_task("labelling", total=n_pending)
 
             def on_done(res: dict) -> None:

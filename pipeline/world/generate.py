@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, replace
 from functools import cache
 from pathlib import Path
 
+from pipeline.progress import counting_progress
 from pipeline.world import GENERATOR_VERSION, SIDE_DIR
 from pipeline.world.cities import LOCATIONS, build_map
 from pipeline.world.presets import PRESETS, Preset, get_preset
@@ -273,25 +274,7 @@ def write_world(tmp: Path, preset: Preset, seed: int, workers: int, progress: bo
 
 
 def _progress(enabled: bool):
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
-
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("scenes"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        disable=not enabled,
-        transient=False,
-    )
+    return counting_progress("scenes", enabled)
 
 
 def _clean_stale(out: Path) -> None:
