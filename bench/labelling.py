@@ -141,12 +141,14 @@ def bench_rasters(dataroot: str, n_samples: int, reps: int) -> dict:
 
 def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray) -> dict:
     """Full builds (cpu rasters + all rules) with the K anchors of the whole world given as a pkl,
-    so a limited build still labels K = 415 anchors."""
+    so a limited build still labels K = 415 anchors. Per build: the start-up (LocalCluster +
+    every worker loading the devkit, maps and rules), the chunk stage (warm workers), the summed
+    task wall and CPU time, and the samples built."""
     import pickle
 
     from pipeline.labelling.job import BuildConfig, build
 
-    res: dict[int, list[float]] = {1: [], 2: []}
+    res: dict[int, list[dict]] = {1: [], 2: []}
     tmp = Path(tempfile.mkdtemp(prefix="bench-labelling-"))
     pkl = tmp / "anchors.pkl"
     pkl.write_bytes(pickle.dumps([a.astype(np.float64) for a in anchors]))
@@ -157,7 +159,12 @@ def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray) -> 
                 cfg = BuildConfig(dataroot=dataroot, version=VERSION, out=str(out), rules_dir=str(ROOT / "rules"),
                                   raster="cpu", anchors_pkl=str(pkl), workers=w, limit=limit, chunk_size=32, quiet=True)
                 r = build(cfg)
-                res[w].append(r.timings["labels"] + r.timings["rasters"])
+                t = r.timings
+                chunks = t["labels"] + t["rasters"]
+                res[w].append({"start": t["workers_start"], "chunks": chunks,
+                               "oneshot": t["workers_start"] + chunks + t["workers_stop"],
+                               "busy": t["worker_busy"], "cpu": t["worker_cpu"],
+                               "samples": sum(r.manifest["counts"]["samples"].values())})
                 shutil.rmtree(out)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -181,17 +188,23 @@ def main() -> None:
     rasters = bench_rasters(args.dataroot, min(args.samples, 30), args.reps)
     workers = bench_workers(args.dataroot, args.limit, args.reps, rules["anchors"])
 
-    med1, med2 = statistics.median(workers[1]), statistics.median(workers[2])
-    speedups = [a / b for a, b in zip(workers[1], workers[2], strict=True)]
+    med = statistics.median
+
+    def col(w: int, key: str) -> list[float]:
+        return [r[key] for r in workers[w]]
+
+    warm = [a / b for a, b in zip(col(1, "chunks"), col(2, "chunks"), strict=True)]
+    oneshot = [a / b for a, b in zip(col(1, "oneshot"), col(2, "oneshot"), strict=True)]
+    n_built = workers[1][0]["samples"]
     full_ms = rules["ctx_ms"] + rules["rules_ms"]
     scale = 415 / rules["K"]
     # Projection: 32k samples x 4 rules x 415 anchors on 2 workers at the measured 2-worker scaling.
     n_proj = 32_000
     lab_s = n_proj * full_ms * scale / 1e3
-    med = statistics.median
     ras_ms = med(rasters["cpu"]["fast_cpu"])
     ras_s = n_proj * ras_ms / 1e3
-    par = statistics.median(speedups)
+    par = med(warm)
+    start_s = med(col(2, "start"))
     lines = [
         "# Labelling benchmarks (`bench/labelling.py`)",
         "",
@@ -225,23 +238,36 @@ def main() -> None:
         "",
         f"CPU time per sample, median of {args.reps} alternating reps; details in bench/results/raster.md.",
         "",
-        f"## Dask: 1 vs 2 workers (chunk stage wall time, cpu rasters + 4 rules, {args.limit} tokens/split, {args.reps} reps)",
+        f"## Dask: 1 vs 2 workers (full builds: cpu rasters + 4 rules, {n_built} samples, chunks of 32, {args.reps} reps, medians)",
         "",
-        "| workers | median s | min..max s |",
-        "| --- | --- | --- |",
-        f"| 1 | {med1:.2f} | {min(workers[1]):.2f}..{max(workers[1]):.2f} |",
-        f"| 2 | {med2:.2f} | {min(workers[2]):.2f}..{max(workers[2]):.2f} |",
+        "| workers | start-up s (cluster + devkit, maps, rules on every worker) | chunk stage s | one-shot s (with the cluster's close) | task wall / CPU s (summed over workers) |",
+        "| --- | --- | --- | --- | --- |",
+        *[
+            f"| {w} | {med(col(w, 'start')):.2f} | {med(col(w, 'chunks')):.2f} ({min(col(w, 'chunks')):.2f}..{max(col(w, 'chunks')):.2f}) | "
+            f"{med(col(w, 'oneshot')):.2f} | {med(col(w, 'busy')):.1f} / {med(col(w, 'cpu')):.1f} |"
+            for w in (1, 2)
+        ],
         "",
-        f"Speed-up 2 vs 1 worker: median {par:.2f}x (per-rep {', '.join(f'{s:.2f}' for s in speedups)}); "
-        "includes LocalCluster start-up and the devkit load on each worker.",
+        f"- Speed-up 2 vs 1 worker, chunk stage (warm workers, the labelling rate): median **{par:.2f}x** "
+        f"(per rep {', '.join(f'{x:.2f}' for x in warm)}); target >= 1.8x.",
+        f"- One-shot (start-up + chunk stage + close): median {med(oneshot):.2f}x (per rep {', '.join(f'{x:.2f}' for x in oneshot)}): the "
+        "start-up runs in parallel on each worker, so it does not shrink with a second worker; it is a fixed cost that a "
+        "nuScenes-scale build amortises.",
+        f"- Where the rest goes: with 2 workers the summed task CPU time is {med(col(2, 'cpu')) / med(col(1, 'cpu')):.2f}x "
+        f"that of 1 worker (two processes sharing L2/L3 and memory), and tasks wait for a core "
+        f"{100 * (med(col(2, 'busy')) / med(col(2, 'cpu')) - 1):.0f} % of their wall time (vs "
+        f"{100 * (med(col(1, 'busy')) / med(col(1, 'cpu')) - 1):.0f} % with 1 worker): the scheduler, the nannies and the "
+        "workers' event loops share the same 2 vCPUs.",
         "",
         "## Projection to nuScenes scale (32k samples x 4 rules x 415 anchors, 2 workers)",
         "",
-        f"- labels: {n_proj} x {full_ms * scale:.1f} ms (linear in K from K = {rules['K']}) = {lab_s / 60:.1f} min on one core,",
-        f"  {lab_s / par / 60:.1f} min on 2 workers at the measured {par:.2f}x;",
-        f"- cpu rasters (fast renderer): {n_proj} x {ras_ms:.2f} ms = {ras_s / 60:.1f} min on one core, {ras_s / par / 60:.1f} min on 2 workers;",
-        f"- total about {(lab_s + ras_s) / par / 60:.1f} min (target <= 10 min); at the ~1.8x two-worker scaling that",
-        f"  ecosystem.md §6 measured on an idle machine: {(lab_s + ras_s) / 1.8 / 60:.1f} min. Real maps are larger than the synthetic",
+        f"- labels: {n_proj} x {full_ms * scale:.1f} ms (linear in K from K = {rules['K']}) = {lab_s / 60:.1f} min on one core;",
+        f"- cpu rasters (fast renderer): {n_proj} x {ras_ms:.2f} ms = {ras_s / 60:.1f} min on one core;",
+        f"- on 2 workers at the measured chunk-stage scaling {par:.2f}x, plus the measured start-up {start_s:.1f} s: "
+        f"**{((lab_s + ras_s) / par + start_s) / 60:.1f} min** (target <= 10 min). The per-sample costs here come from "
+        "random samples (cold per-sample agent cache); a build visits the samples in order, so the built samples/s above is the "
+        f"better rate: {n_proj} / ({n_built} / {med(col(2, 'chunks')):.1f} s) x {scale:.2f} = "
+        f"{n_proj / (n_built / med(col(2, 'chunks'))) * scale / 60:.1f} min on 2 workers. Real maps are larger than the synthetic",
         "  ones; the STRtree queries keep the per-sample cost close to flat in map size, the devkit raster does not.",
         "",
     ]

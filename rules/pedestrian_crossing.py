@@ -27,7 +27,7 @@ Choices and known limits:
   the whole horizon.
 * Only the first 5 s are judged. Cyclists on crossings are not counted (nuScenes cyclists
   usually ride on the road). A crossing narrower than twice the tolerance is used unshrunk.
-* The step boxes follow the chord between 0.5 s poses (see ``geometry.step_boxes``).
+* The step boxes follow the chord between 0.5 s poses (see ``geometry.step_box_corners``).
 
 Measured on the ``small`` world (100 scenes, full build): GT-violation rate 8.4 % → 2.1 % (train 2.0, val 2.5),
 active 41.7 % → 35.1 %.
@@ -60,7 +60,7 @@ def check(ctx: RuleContext) -> np.ndarray:
     pts = shapely.points(pred.reshape(-1, 2))
     cand = np.unique(layer.tree.query(pts, predicate="dwithin", distance=float(radius.max()) + PED_MARGIN_M)[1])
     in_horizon = t[1:] <= HORIZON_S  # [T] steps ending within the horizon
-    steps = None
+    corners = None
     for c in cand:  # the few crossings pedestrians are on or near
         crossing = layer.geoms[c]
         if shapely.intersects(crossing, ctx.agent.box):
@@ -70,11 +70,10 @@ def check(ctx: RuleContext) -> np.ndarray:
         occ_step = (occ[:-1] | occ[1:]) & in_horizon  # [T]
         if not occ_step.any():
             continue
-        if steps is None:  # [K, T], built once per sample
-            steps = geo.step_boxes(geo.path_points(ctx), geo.path_headings(ctx),
-                                   float(ctx.agent.size[1]), float(ctx.agent.size[0]))
+        if corners is None:  # [K, T, 4, 2], once per sample
+            corners = geo.step_box_corners(geo.path_points(ctx), geo.path_headings(ctx),
+                                           float(ctx.agent.size[1]), float(ctx.agent.size[0]))
         inner = crossing.buffer(-ENTRY_TOLERANCE_M)
         inner = crossing if inner.is_empty else inner
-        shapely.prepare(inner)
-        ok &= ~shapely.intersects(inner, steps[:, occ_step]).any(axis=1)
+        ok &= ~geo.any_polygon_intersects(inner, corners[:, occ_step])
     return ok

@@ -20,7 +20,11 @@ other rules' parts are reused. A corrupt cached part is a hard error naming the 
 
 Tasks are chunks of ``chunk_size`` samples of one split (about 1-2 s each); a worker loads the
 devkit, the map indexes, the rules and the rasterizer once (``_worker_state``) and writes its own
-files, so nothing but small summaries travels back to the client.
+files, so nothing but small summaries travels back to the client. Before any chunk is queued,
+``warm_worker`` runs once on every connected worker: a worker that cannot read the inputs stops
+the build with one error naming it, and the manifest's timings separate that start-up
+(``workers_start``) and the cluster's close (``workers_stop``) from the chunk stage
+(``rasters`` + ``labels``, with the workers' summed task wall and CPU time beside it).
 """
 
 from __future__ import annotations
@@ -349,7 +353,7 @@ def run_chunk(spec: ChunkSpec) -> dict:
     """Task body (runs on a worker): the chunk's missing raster shard and rule parts."""
     state = _worker_state(spec.dataroot, spec.version)
     result = {"split": spec.split, "shard": spec.shard, "n": len(spec.tokens), "pid": os.getpid()}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     if spec.raster is not None:
         result.update(_render_rasters(state, spec))
     t1 = time.perf_counter()
@@ -357,7 +361,24 @@ def run_chunk(spec: ChunkSpec) -> dict:
         result.update(_label_rules(state, spec, _anchors(state, spec.base_dir)))
     t2 = time.perf_counter()
     result["t_raster"], result["t_labels"] = t1 - t0, t2 - t1
+    result["t_cpu"] = time.thread_time() - c0
     return result
+
+
+def warm_worker(spec: ChunkSpec) -> int:
+    """Task body: load what every chunk of this build needs (devkit, map indexes, rasterizer,
+    rules, anchors) into the worker's cache, so the chunk stage runs at full rate and a worker
+    that cannot read the inputs fails once, before any chunk is queued. Returns the worker's pid."""
+    state = _worker_state(spec.dataroot, spec.version)
+    if spec.raster is not None:
+        _rasterizer(state, spec.raster)
+    if spec.rules_todo:
+        _rules(state, spec.rules_dir, spec.rules_todo)
+        _anchors(state, spec.base_dir)
+        builder = _context_builder(state)
+        for location in sorted({log["location"] for log in state["nusc"].log}):
+            builder.map_index(location)
+    return os.getpid()
 
 
 # ----------------------------------------------------------------------------- client side
@@ -531,12 +552,33 @@ def _plan_chunks(samples: pa.Table, cfg: BuildConfig, dataroot: Path, rules_dir:
     return pending, skipped, layout
 
 
-def _run_serial(pending: list[ChunkSpec], on_done) -> None:
+def _run_serial(pending: list[ChunkSpec], on_done, on_ready) -> None:
+    warm_worker(pending[0])
+    on_ready()
     for spec in pending:
         on_done(run_chunk(spec))
 
 
-def _run_dask(pending: list[ChunkSpec], cfg: BuildConfig, on_done) -> None:
+def _warm_workers(client, spec: ChunkSpec) -> None:
+    """Run :func:`warm_worker` once on every worker connected now (workers that join later load
+    lazily in their first chunk); a failure names the worker and stops the build before any
+    chunk runs."""
+    workers = sorted(client.scheduler_info()["workers"])
+    futures = [
+        client.submit(warm_worker, spec, workers=[w], allow_other_workers=False, pure=False, key=f"warm-{i}-{os.getpid()}")
+        for i, w in enumerate(workers)
+    ]
+    for w, fut in zip(workers, futures, strict=True):
+        try:
+            fut.result()
+        except Exception as exc:
+            raise BuildError(
+                f"Dask worker {w} cannot load the build's inputs ({format_exception(exc)}); every worker "
+                f"must see --dataroot {spec.dataroot}, the rules and the output directory at the same paths"
+            ) from None
+
+
+def _run_dask(pending: list[ChunkSpec], cfg: BuildConfig, on_done, on_ready) -> None:
     import logging
 
     from distributed import Client, LocalCluster, as_completed
@@ -548,17 +590,25 @@ def _run_dask(pending: list[ChunkSpec], cfg: BuildConfig, on_done) -> None:
         except (OSError, TimeoutError) as exc:
             raise BuildError(f"cannot reach the Dask scheduler at {cfg.scheduler}: {exc}") from None
     else:
+        import dask
+
         n_workers = cfg.workers or os.cpu_count() or 1
-        cluster = LocalCluster(
-            processes=True,
-            n_workers=n_workers,
-            threads_per_worker=1,
-            dashboard_address="127.0.0.1:0",
-            silence_logs=logging.ERROR,
-        )
+        # The workers' statistical profiler samples every thread's stack each 10 ms; on a
+        # 2-core machine that costs the labelling ~5 % (ecosystem.md §6). The Nanny hands this
+        # config to the worker processes it spawns. The dashboard works, without its profile tab.
+        with dask.config.set({"distributed.worker.profile.enabled": False}):
+            cluster = LocalCluster(
+                processes=True,
+                n_workers=n_workers,
+                threads_per_worker=1,
+                dashboard_address="127.0.0.1:0",
+                silence_logs=logging.ERROR,
+            )
         client = Client(cluster)
     try:
         _say(cfg, f"Dask dashboard: {client.dashboard_link}")
+        _warm_workers(client, pending[0])
+        on_ready()
         futures = [client.submit(run_chunk, spec, key=f"chunk-{spec.split}-{spec.shard}-{os.getpid()}", pure=False) for spec in pending]
         first_error: BaseException | None = None
         for fut in as_completed(futures):
@@ -623,22 +673,28 @@ def build(cfg: BuildConfig) -> BuildResult:
     n_pending = sum(len(s.tokens) for s in pending)
     _say(cfg, f"{len(layout)} chunks: {len(pending)} to run ({n_pending} samples), {skipped} complete in the cache")
     t0 = time.perf_counter()
-    task_times = {"t_raster": 0.0, "t_labels": 0.0}
+    task_times = {"t_raster": 0.0, "t_labels": 0.0, "t_cpu": 0.0}
+    ready = {"t": t0}  # when every worker has its inputs loaded
     if pending:
 
         with counting_progress("samples", enabled=not cfg.quiet) as prog:
             task = prog.add_task("labelling", total=n_pending)
 
+            def on_ready() -> None:
+                ready["t"] = time.perf_counter()
+
             def on_done(res: dict) -> None:
+                ready["last"] = time.perf_counter()
                 prog.advance(task, res["n"])
                 task_times["t_raster"] += res["t_raster"]
                 task_times["t_labels"] += res["t_labels"]
+                task_times["t_cpu"] += res["t_cpu"]
 
             try:
                 if cfg.workers == 0 and not cfg.scheduler:
-                    _run_serial(pending, on_done)
+                    _run_serial(pending, on_done, on_ready)
                 else:
-                    _run_dask(pending, cfg, on_done)
+                    _run_dask(pending, cfg, on_done, on_ready)
             except BuildError:
                 raise
             except Exception as exc:  # a whole task failed (per-sample errors never get here)
@@ -646,11 +702,21 @@ def build(cfg: BuildConfig) -> BuildResult:
                     f"a labelling task failed ({format_exception(exc)}); finished chunks are kept in "
                     f"{base_dir}, re-run the same command to resume"
                 ) from exc
-    wall = time.perf_counter() - t0
+    t_end = time.perf_counter()
+    t_last = ready.get("last", t_end)
+    wall = t_last - ready["t"]
     busy = task_times["t_raster"] + task_times["t_labels"]
-    # Wall time split in proportion to the workers' busy time in each stage.
+    # Start-up: cluster, then every worker loading the devkit, maps, rules (warm_worker);
+    # stop: closing the cluster after the last chunk.
+    timings["workers_start"] = ready["t"] - t0
+    timings["workers_stop"] = t_end - t_last
+    # Chunk-stage wall time split in proportion to the workers' busy time in each stage.
     timings["rasters"] = wall * task_times["t_raster"] / busy if busy else 0.0
     timings["labels"] = wall * task_times["t_labels"] / busy if busy else 0.0
+    # Summed over all workers: busy / (chunk wall x workers) is the parallel efficiency of the
+    # chunk stage; busy - cpu is time a task thread waited for a core.
+    timings["worker_busy"] = busy
+    timings["worker_cpu"] = task_times["t_cpu"]
 
     manifest = _assemble(cfg, out, ds_dir, base_dir, samples, aset, rules, raster, identity, layout, timings, t_start)
     return BuildResult(ds_dir, ds_id, manifest, len(pending), skipped, timings)

@@ -134,11 +134,11 @@ def swept_footprints(points: np.ndarray, headings: np.ndarray, length: float, wi
     return out
 
 
-def step_boxes(points: np.ndarray, headings: np.ndarray, length: float, width: float) -> np.ndarray:
-    """[K, N-1] polygons: the area a ``length`` × ``width`` box covers during each step
-    (pose i-1 → i) of each path, as one rectangle from the rear of the box at pose i-1 to its
-    front at pose i, oriented along the step (``headings[:, i]``, which carries the previous
-    heading over sub-``MIN_STEP_M`` steps). One ``shapely.polygons`` call for all K × (N-1).
+def step_box_corners(points: np.ndarray, headings: np.ndarray, length: float, width: float) -> np.ndarray:
+    """[K, N-1, 4, 2] corners of the area a ``length`` × ``width`` box covers during each step
+    (pose i-1 → i) of each path: one rectangle from the rear of the box at pose i-1 to its front
+    at pose i, oriented along the step (``headings[:, i]``, which carries the previous heading
+    over sub-``MIN_STEP_M`` steps). Plain numpy; :func:`step_boxes` makes them polygons.
 
     Used where *when* a box is somewhere matters (e.g. entering a crossing while it is
     occupied); :func:`swept_footprints` is the exact union over the whole path. On curves the
@@ -148,8 +148,40 @@ def step_boxes(points: np.ndarray, headings: np.ndarray, length: float, width: f
     u = unit(headings[:, 1:])
     n = np.stack([-u[..., 1], u[..., 0]], axis=-1) * (0.5 * width)
     back, front = p0 - 0.5 * length * u, p1 + 0.5 * length * u
-    corners = np.stack([back + n, front + n, front - n, back - n], axis=-2)  # [K, N-1, 4, 2]
-    return shapely.polygons(corners)
+    return np.stack([back + n, front + n, front - n, back - n], axis=-2)
+
+
+def step_boxes(points: np.ndarray, headings: np.ndarray, length: float, width: float) -> np.ndarray:
+    """[K, N-1] polygons of :func:`step_box_corners` (one ``shapely.polygons`` call)."""
+    return shapely.polygons(step_box_corners(points, headings, length, width))
+
+
+def any_polygon_intersects(geom, corners: np.ndarray) -> np.ndarray:
+    """[K] bool: does any of the polygons ``corners`` [K, S, V, 2] of row k intersect ``geom``.
+
+    Equal to ``shapely.intersects(geom, shapely.polygons(corners)).any(axis=1)``, but only the
+    polygons whose bounding box meets ``geom``'s become shapely objects: creating the K × S
+    polygons is what costs (~2 µs each; 5k per sample for K = 415 step boxes), and a crossing or
+    a junction is reached by few of them. Bounding-box overlap is necessary for intersection, so
+    the answer is exact.
+    """
+    corners = np.asarray(corners, dtype=float)
+    k, s = corners.shape[:2]
+    hit = np.zeros((k, s), dtype=bool)
+    if k == 0 or s == 0 or shapely.is_empty(geom):
+        return np.zeros(k, dtype=bool)
+    x0, y0, x1, y1 = shapely.bounds(geom)
+    # [K, S, 2] box bounds; elementwise over the V corners (numpy's reduce over a length-4
+    # axis is ~20x slower than this).
+    lo, hi = corners[:, :, 0].copy(), corners[:, :, 0].copy()
+    for v in range(1, corners.shape[2]):
+        np.minimum(lo, corners[:, :, v], out=lo)
+        np.maximum(hi, corners[:, :, v], out=hi)
+    near = (lo[..., 0] <= x1) & (hi[..., 0] >= x0) & (lo[..., 1] <= y1) & (hi[..., 1] >= y0)
+    if near.any():
+        shapely.prepare(geom)
+        hit[near] = shapely.intersects(geom, shapely.polygons(corners[near]))
+    return hit.any(axis=1)
 
 
 def box_polygons(xy: np.ndarray, yaw: np.ndarray, size: np.ndarray) -> np.ndarray:

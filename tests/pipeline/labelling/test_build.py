@@ -239,3 +239,31 @@ def test_labels_do_not_depend_on_the_number_of_workers(mini_world, quick_build, 
     a = np.concatenate([np.load(p) for p in sorted((serial.dataset_dir / "rasters").glob("*.npy"))])
     b = np.concatenate([np.load(p) for p in sorted((dask.dataset_dir / "rasters").glob("*.npy"))])
     np.testing.assert_array_equal(a, b)
+
+
+def test_a_worker_that_cannot_load_the_inputs_stops_the_build_naming_it(tmp_path):
+    """The warm-up runs on every worker before any chunk; its failure is one BuildError that
+    names the worker and the fix (the same paths on every worker)."""
+    from pipeline.labelling.job import ChunkSpec, _warm_workers
+
+    class Future:
+        def result(self):
+            raise FileNotFoundError("Database version not found: /data/sets/nuscenes/v1.0-trainval")
+
+    class Client:
+        submitted: list = []
+
+        def scheduler_info(self):
+            return {"workers": {"tcp://10.0.0.7:40311": {}}}
+
+        def submit(self, fn, spec, **kw):
+            self.submitted.append(kw["workers"])
+            return Future()
+
+    spec = ChunkSpec(split="train", shard=0, dataroot="/data/sets/nuscenes", version="v1.0-trainval",
+                     base_dir=str(tmp_path), rules_dir=str(DEFAULT_RULES_DIR), sample_idx=(), tokens=(),
+                     raster=None, rules_todo=())
+    client = Client()
+    with pytest.raises(BuildError, match=r"tcp://10\.0\.0\.7:40311.*Database version not found.*same paths"):
+        _warm_workers(client, spec)
+    assert client.submitted == [["tcp://10.0.0.7:40311"]]
