@@ -210,7 +210,8 @@ def main() -> None:
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} vCPUs; world `{Path(args.dataroot).name}`; "
         f"K = {rules['K']}; {rules['n']} random samples for the per-sample timings; load average at the end "
-        f"{os.getloadavg()[0]:.1f} (other jobs on the same 2 vCPUs distort every timing, most of all the worker scaling).",
+        f"{os.getloadavg()[0]:.1f} (this script's own 2-worker builds included; other jobs on the same 2 vCPUs would distort every "
+        "timing, most of all the worker scaling).",
         "",
         "## Rules: vectorised vs the reference's per-anchor shapely loop",
         "",

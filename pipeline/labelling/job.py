@@ -619,9 +619,36 @@ def _run_dask(pending: list[ChunkSpec], cfg: BuildConfig, on_done, on_ready) -> 
         if first_error is not None:
             raise first_error
     finally:
+        if cluster is not None:
+            _quiet_shutdown(client)
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _drop_heartbeat_error(record) -> bool:
+    """logging filter: False for the worker's "Failed to communicate with scheduler during
+    heartbeat" record."""
+    return not record.getMessage().startswith("Failed to communicate with scheduler during heartbeat")
+
+
+def _install_heartbeat_filter() -> None:
+    import logging
+
+    logging.getLogger("distributed.worker").addFilter(_drop_heartbeat_error)
+
+
+def _quiet_shutdown(client) -> None:
+    """Before our own LocalCluster closes: a worker whose heartbeat races the scheduler's close
+    logs a benign ERROR with a traceback (dask/distributed#7105; about 1 close in 10 on a loaded
+    2-core machine). Filter exactly that record on the workers; nothing else is silenced. A
+    worker already gone cannot log it, so a failed call changes nothing and is not an error."""
+    import contextlib
+
+    from distributed.comm.core import CommClosedError
+
+    with contextlib.suppress(CommClosedError, OSError, TimeoutError):
+        client.run(_install_heartbeat_filter)
 
 
 def _link(src: Path, dst: Path) -> None:

@@ -267,3 +267,16 @@ def test_a_worker_that_cannot_load_the_inputs_stops_the_build_naming_it(tmp_path
     with pytest.raises(BuildError, match=r"tcp://10\.0\.0\.7:40311.*Database version not found.*same paths"):
         _warm_workers(client, spec)
     assert client.submitted == [["tcp://10.0.0.7:40311"]]
+
+
+def test_shutdown_filter_drops_only_the_benign_heartbeat_record():
+    """Before closing its LocalCluster the build filters the worker's heartbeat-race ERROR
+    (dask/distributed#7105) and nothing else, not even the other heartbeat error."""
+    import logging
+
+    def record(msg: str) -> logging.LogRecord:
+        return logging.LogRecord("distributed.worker", logging.ERROR, __file__, 1, msg, None, None)
+
+    assert not job._drop_heartbeat_error(record("Failed to communicate with scheduler during heartbeat."))
+    assert job._drop_heartbeat_error(record("Unexpected exception during heartbeat. Closing worker."))
+    assert job._drop_heartbeat_error(record("Compute Failed"))
