@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -229,7 +230,13 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
     so parallel jobs do not distort it.
     """
     from model.evaluate import measure_run_latency
-    from model.train import open_artifacts, stage1_key
+    from model.train import (
+        identity_mismatch,
+        open_artifacts,
+        run_identity,
+        stage1_identity,
+        stage1_key,
+    )
 
     if name not in PROTOCOLS:
         raise ConfigError(f"unknown experiment {name!r}; choose one of {', '.join(PROTOCOLS)}")
@@ -251,11 +258,22 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
             todo.append(_Job(row, seed, cfg, root / "runs" / row.slug / f"seed{seed}"))
     manifest = open_artifacts(todo[0].cfg)
 
+    if resume:  # a recorded run of another identity (new artifacts, changed preset) is stale
+        for j in todo:
+            why = identity_mismatch(j.run_dir, run_identity(j.cfg, manifest))
+            if why:
+                log(f"[{name}] {j.row.label} seed {j.seed}: the run in {j.run_dir} differs ({why}); training it again")
+                shutil.rmtree(j.run_dir)
     pending = [j for j in todo if not (resume and (j.run_dir / "eval" / "metrics.json").exists())]
     priors: dict[str, Any] = {}
     for j in pending:
         if j.cfg.model.uses_prior:
             priors.setdefault(stage1_key(j.cfg, manifest), j.cfg)
+    for key, c in priors.items():  # a cached prior without (or with another) identity record
+        why = identity_mismatch(prior_cache / key, stage1_identity(c, manifest))
+        if resume and why:
+            log(f"[{name}] prior {key} in {prior_cache / key} differs ({why}); training it again")
+            shutil.rmtree(prior_cache / key)
     if priors:
         log(f"[{name}] stage 1: {len(priors)} distinct prior(s), {jobs} job(s)")
     for key, dt in zip(priors, _map(_stage1_job, [(c, prior_cache / k) for k, c in priors.items()], jobs),

@@ -486,8 +486,63 @@ def _print_epoch(label: str, row: dict[str, Any], monitor: str) -> None:
 
 # ----------------------------------------------------------------------------- stages
 
-def write_run_metadata(run_dir: Path, cfg: Config, manifest: dict[str, Any], extra: dict | None = None) -> None:
-    """config.json/.toml, seed, library versions and the artifact identity beside the outputs."""
+#: Config fields that never change a run's outputs: where the artifacts live (their dataset id
+#: stands in for them), how progress is shown, how many loader processes feed the batches.
+_NOT_IDENTITY: tuple[tuple[str, str], ...] = (("data", "artifacts"), ("data", "num_workers"), ("run", "progress"))
+
+
+def run_identity(cfg: Config, manifest: dict[str, Any]) -> dict[str, Any]:
+    """What a stage-2 run's outputs depend on: the config (less `_NOT_IDENTITY`) and the
+    artifacts' dataset id. Recorded in run.json; a finished run is reused only for the same."""
+    d = cfg.to_dict()
+    for section, key in _NOT_IDENTITY:
+        d[section].pop(key, None)
+    return json.loads(json.dumps({"dataset_id": manifest.get("dataset_id"), "config": d}, default=str))
+
+
+def _flat(d: Any, prefix: str = "") -> dict[str, Any]:
+    if not isinstance(d, dict):
+        return {prefix: d}
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}.{k}" if prefix else str(k)))
+    return out
+
+
+def identity_mismatch(run_dir: Path, identity: dict[str, Any]) -> str:
+    """'' when `run_dir` holds no run or a run recorded with `identity`; else what differs
+    (up to three keys, "key: recorded -> now")."""
+    meta_path = run_dir / "run.json"
+    if not meta_path.exists():
+        return ""
+    try:
+        recorded = json.loads(meta_path.read_text()).get("identity")
+    except json.JSONDecodeError:
+        return f"{meta_path} is not valid JSON"
+    if recorded is None:
+        return "run.json records no identity (written by an older version)"
+    if recorded == identity:
+        return ""
+    old, new = _flat(recorded), _flat(identity)
+    diff = [f"{k.removeprefix('config.')}: {old.get(k)!r} -> {new.get(k)!r}"
+            for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+    return "; ".join(diff[:3]) + (f"; +{len(diff) - 3} more" if len(diff) > 3 else "")
+
+
+def check_resumable(run_dir: Path, identity: dict[str, Any]) -> None:
+    """Raise TrainingError when `--resume` would continue (or reuse) a run of another identity."""
+    why = identity_mismatch(run_dir, identity)
+    if why:
+        raise TrainingError(
+            f"{run_dir} holds a run of another configuration ({why}); --resume only continues the same run: "
+            "choose a new --out, or drop --resume to train there from scratch"
+        )
+
+
+def write_run_metadata(run_dir: Path, cfg: Config, manifest: dict[str, Any], extra: dict | None = None,
+                       identity: dict[str, Any] | None = None) -> None:
+    """config.json/.toml, seed, library versions, the artifact identity and the run identity
+    (default :func:`run_identity`) beside the outputs."""
     import hashlib
 
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -501,6 +556,7 @@ def write_run_metadata(run_dir: Path, cfg: Config, manifest: dict[str, Any], ext
                       "manifest_sha256": hashlib.sha256(
                           (Path(cfg.data.artifacts) / "manifest.json").read_bytes()).hexdigest()},
         "config_hash": config_hash(cfg.to_dict()),
+        "identity": identity if identity is not None else run_identity(cfg, manifest),
         **(extra or {}),
     }
     atomic_write_json(run_dir / "run.json", meta)
@@ -521,8 +577,8 @@ def stage1_tasks(cfg: Config, manifest: dict[str, Any]) -> list[Task]:
                  "multilabel", g, monitor="rule_bce") for i, (n, g) in enumerate(zip(names, groups, strict=True))]
 
 
-def stage1_key(cfg: Config, manifest: dict[str, Any]) -> str:
-    """Cache key of a stage-1 prior: everything that changes it, nothing else."""
+def stage1_identity(cfg: Config, manifest: dict[str, Any]) -> dict[str, Any]:
+    """What a stage-1 prior depends on, nothing else (models that share it may differ in the rest)."""
     d = cfg.to_dict()
     relevant = {
         "dataset_id": manifest.get("dataset_id"),
@@ -531,7 +587,12 @@ def stage1_key(cfg: Config, manifest: dict[str, Any]) -> str:
         "model": {**{k: v for k, v in d["model"].items() if k != "name"}, "head": cfg.model.head},
         "stage1": d["stage1"],
     }
-    return config_hash(relevant)
+    return json.loads(json.dumps(relevant, default=str))
+
+
+def stage1_key(cfg: Config, manifest: dict[str, Any]) -> str:
+    """Cache key of a stage-1 prior: a hash of :func:`stage1_identity`."""
+    return config_hash(stage1_identity(cfg, manifest))
 
 
 def run_stage1(cfg: Config, out_dir: Path, *, resume: bool = False,
@@ -544,10 +605,13 @@ def run_stage1(cfg: Config, out_dir: Path, *, resume: bool = False,
     manifest = open_artifacts(cfg)
     tasks = stage1_tasks(cfg, manifest)
     prior_dir = out_dir / "prior"
-    if resume and (prior_dir / "prior.json").exists():
-        return prior_dir
+    identity = stage1_identity(cfg, manifest)
+    if resume:
+        check_resumable(out_dir, identity)
+        if (prior_dir / "prior.json").exists():
+            return prior_dir
     if ctx.dist.is_main:
-        write_run_metadata(out_dir, cfg, manifest, {"stage": 1, "tasks": [t.name for t in tasks]})
+        write_run_metadata(out_dir, cfg, manifest, {"stage": 1, "tasks": [t.name for t in tasks]}, identity=identity)
     first = make_dataset(cfg, "val", tasks[0].rule_names, city=cfg.data.train_city)
     anchors = first.anchors
     model = build_model(cfg, anchors.shape[0]).to(ctx.device)
@@ -582,6 +646,8 @@ def run_stage2(cfg: Config, out_dir: Path, prior_path: Path | None = None, *,
     ctx = Context.create(cfg)
     seed_everything(cfg.run.seed + 1, cfg.run.deterministic)  # stage 2 draws its own streams
     manifest = open_artifacts(cfg)
+    if resume:  # before run.json is rewritten: a finished run of another config is not "done"
+        check_resumable(out_dir, run_identity(cfg, manifest))
     if cfg.model.uses_prior and prior_path is None:
         raise TrainingError(f"model {cfg.model.name} needs a stage-1 prior: pass --prior PRIOR.pt "
                             "or use `shift-train run`")

@@ -63,3 +63,24 @@ def test_parallel_jobs_give_the_same_results(tiny_artifacts, tmp_path):
                             if "latency" not in k and "throughput" not in k} for r in rows}
 
     assert json.dumps(metrics(tmp_path / "serial")) == json.dumps(metrics(tmp_path / "parallel"))
+
+
+def test_finished_runs_are_reused_only_for_the_same_artifacts(tiny_artifacts, tmp_path):
+    """New labels (another dataset id) make the recorded runs stale: they are trained again,
+    not silently reported; the same artifacts again reuse them."""
+    from tests.fixtures.tiny_artifacts import write_tiny_artifacts
+
+    other = write_tiny_artifacts(tmp_path / "ds-other", seed=1)
+    kw = dict(out=tmp_path / "res", seeds=[0], rows=["covernet"],
+              overrides=[*TINY, "stage2.epochs=1", "eval.n_qualitative=0"])
+    logs: list[str] = []
+    run_experiment("full", str(tiny_artifacts), log=logs.append, **kw)
+    run_dir = tmp_path / "res" / "full" / "runs" / "covernet" / "seed0"
+    first = (run_dir / "eval" / "metrics.json").stat().st_mtime_ns
+    run_experiment("full", str(tiny_artifacts), log=logs.append, **kw)
+    assert (run_dir / "eval" / "metrics.json").stat().st_mtime_ns == first
+    assert not any("training it again" in line for line in logs)
+    run_experiment("full", str(other), log=logs.append, **kw)
+    assert any("differs (dataset_id:" in line and "training it again" in line for line in logs)
+    want = json.loads((other / "manifest.json").read_text())["dataset_id"]
+    assert json.loads((run_dir / "run.json").read_text())["artifacts"]["dataset_id"] == want

@@ -127,3 +127,22 @@ def test_posthoc_temperature_is_fitted_on_validation_and_keeps_rankings(tiny_art
     for key in ("minADE_1", "minADE_5", "minFDE_1", "RNK", "viol_top1/all"):
         assert cal[key] == pytest.approx(raw[key])
     assert cal["NLL_raw"] == pytest.approx(raw["NLL"]) and cal["ECE_raw"] == pytest.approx(raw["ECE"])
+
+
+def test_resume_refuses_a_run_of_another_configuration(tiny_artifacts, tmp_path):
+    """--resume continues the same run only: a changed setting is one clear error naming it,
+    while the artifacts' location and the progress display are not part of a run's identity."""
+    import shutil
+
+    cfg = cfg_for(tiny_artifacts, "model.name=covernet")
+    run_full(cfg, tmp_path / "run")
+    best = tmp_path / "run" / "stage2" / "best.pt"
+    before = best.stat().st_mtime_ns
+    changed = cfg_for(tiny_artifacts, "model.name=covernet", "stage2.lr=0.05")
+    with pytest.raises(TrainingError, match=r"another configuration \(stage2\.lr: 0\.0 -> 0\.05\).*new --out"):
+        run_full(changed, tmp_path / "run", resume=True)
+    moved = tmp_path / "elsewhere" / tiny_artifacts.name
+    shutil.copytree(tiny_artifacts, moved)
+    res, _ = run_full(cfg_for(moved, "model.name=covernet", "run.progress=true"), tmp_path / "run", resume=True)
+    assert best.stat().st_mtime_ns == before  # the finished run was reused, not retrained
+    assert res.resumed_from == cfg.stage2.epochs
