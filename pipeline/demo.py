@@ -57,6 +57,7 @@ def main() -> None:
 
     dataset = run("shift-label", "build", "--dataroot", str(WORLD), "--version", VERSION,
                   "--out", "data/artifacts", "--raster", "cpu", capture=True).strip().splitlines()[-1]
+    dataset = os.path.relpath(dataset)  # the run configs record it: relative to the checkout, portable
     run("shift-label", "stats", "--artifacts", dataset)
     # The experiment prints its Markdown table (also written to results/full/table.md).
     run("shift-train", "experiment", "full", "--artifacts", dataset, "--out", "results",
