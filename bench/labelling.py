@@ -1,7 +1,11 @@
 """Labelling benchmarks: vectorised rules vs the reference's per-anchor shapely loop, 1 vs 2 Dask
 workers, raster throughput, and the projection to nuScenes scale.
 
-    .venv/bin/python bench/labelling.py --dataroot data/worlds/mini [--samples 120] [--reps 3]
+    .venv/bin/python bench/labelling.py [--dataroot data/worlds/small --version v1.0-trainval]
+        [--samples 60] [--reps 3] [--limit N] [--chunk-size N]
+
+(the numbers in bench/RESULTS.md: the `small` world of `make demo`, every sample, the build's
+default chunk size; about 10 min on 2 cores).
 
 Writes bench/results/labelling.md. All ratios are against baselines measured in the same run.
 The 2-vCPU machine is noisy (ecosystem.md §6): the worker scaling is the median of repeated runs,
@@ -139,7 +143,7 @@ def bench_rasters(dataroot: str, n_samples: int, reps: int) -> dict:
     return mod.bench(dataroot, VERSION, n_samples, reps)
 
 
-def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray) -> dict:
+def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray, chunk_size: int) -> dict:
     """Full builds (cpu rasters + all rules) with the K anchors of the whole world given as a pkl,
     so a limited build still labels K = 415 anchors. Per build: the start-up (LocalCluster +
     every worker loading the devkit, maps and rules), the chunk stage (warm workers), the summed
@@ -157,7 +161,7 @@ def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray) -> 
             for w in (1, 2):
                 out = tmp / f"w{w}-{rep}"
                 cfg = BuildConfig(dataroot=dataroot, version=VERSION, out=str(out), rules_dir=str(ROOT / "rules"),
-                                  raster="cpu", anchors_pkl=str(pkl), workers=w, limit=limit, chunk_size=32, quiet=True)
+                                  raster="cpu", anchors_pkl=str(pkl), workers=w, limit=limit, chunk_size=chunk_size, quiet=True)
                 r = build(cfg)
                 t = r.timings
                 chunks = t["labels"] + t["rasters"]
@@ -173,20 +177,25 @@ def bench_workers(dataroot: str, limit: int, reps: int, anchors: np.ndarray) -> 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--version", default="v1.0-mini", help="devkit version of --dataroot")
-    ap.add_argument("--dataroot", default=str(ROOT / "data" / "worlds" / "mini"))
+    ap.add_argument("--version", default="v1.0-trainval", help="devkit version of --dataroot")
+    ap.add_argument("--dataroot", default=str(ROOT / "data" / "worlds" / "small"), help="default: the world `make demo` writes")
     ap.add_argument("--samples", type=int, default=60, help="samples for the per-sample timings")
-    ap.add_argument("--limit", type=int, default=60, help="tokens per split for the worker-scaling builds")
+    ap.add_argument("--limit", type=int, default=100_000, help="tokens per split for the worker-scaling builds (default: all)")
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--k", type=int, default=415)
+    ap.add_argument("--chunk-size", type=int, default=0, help="samples per task (0: the build's default)")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "labelling.md"))
     args = ap.parse_args()
+    if args.chunk_size <= 0:
+        from pipeline.labelling.job import DEFAULT_CHUNK_SIZE
+
+        args.chunk_size = DEFAULT_CHUNK_SIZE
     global VERSION
     VERSION = args.version
 
     rules = bench_rules(args.dataroot, args.samples, args.k)
     rasters = bench_rasters(args.dataroot, min(args.samples, 30), args.reps)
-    workers = bench_workers(args.dataroot, args.limit, args.reps, rules["anchors"])
+    workers = bench_workers(args.dataroot, args.limit, args.reps, rules["anchors"], args.chunk_size)
 
     med = statistics.median
 
@@ -239,7 +248,7 @@ def main() -> None:
         "",
         f"CPU time per sample, median of {args.reps} alternating reps; details in bench/results/raster.md.",
         "",
-        f"## Dask: 1 vs 2 workers (full builds: cpu rasters + 4 rules, {n_built} samples, chunks of 32, {args.reps} reps, medians)",
+        f"## Dask: 1 vs 2 workers (full builds: cpu rasters + 4 rules, {n_built} samples, chunks of {args.chunk_size}, {args.reps} reps, medians)",
         "",
         "| workers | start-up s (cluster + devkit, maps, rules on every worker) | chunk stage s | one-shot s (with the cluster's close) | task wall / CPU s (summed over workers) |",
         "| --- | --- | --- | --- | --- |",
