@@ -365,10 +365,11 @@ def run_chunk(spec: ChunkSpec) -> dict:
     return result
 
 
-def warm_worker(spec: ChunkSpec) -> int:
-    """Task body: load what every chunk of this build needs (devkit, map indexes, rasterizer,
-    rules, anchors) into the worker's cache, so the chunk stage runs at full rate and a worker
-    that cannot read the inputs fails once, before any chunk is queued. Returns the worker's pid."""
+def warm_worker(spec: ChunkSpec, locations: tuple[str, ...] = ()) -> int:
+    """Task body: load what every chunk of this build needs (devkit, the map indexes of
+    ``locations``, rasterizer, rules, anchors) into the worker's cache, so the chunk stage runs at
+    full rate and a worker that cannot read the inputs fails once, before any chunk is queued.
+    Returns the worker's pid."""
     state = _worker_state(spec.dataroot, spec.version)
     if spec.raster is not None:
         _rasterizer(state, spec.raster)
@@ -376,7 +377,7 @@ def warm_worker(spec: ChunkSpec) -> int:
         _rules(state, spec.rules_dir, spec.rules_todo)
         _anchors(state, spec.base_dir)
         builder = _context_builder(state)
-        for location in sorted({log["location"] for log in state["nusc"].log}):
+        for location in locations:
             builder.map_index(location)
     return os.getpid()
 
@@ -552,20 +553,21 @@ def _plan_chunks(samples: pa.Table, cfg: BuildConfig, dataroot: Path, rules_dir:
     return pending, skipped, layout
 
 
-def _run_serial(pending: list[ChunkSpec], on_done, on_ready) -> None:
-    warm_worker(pending[0])
+def _run_serial(pending: list[ChunkSpec], locations: tuple[str, ...], on_done, on_ready) -> None:
+    warm_worker(pending[0], locations)
     on_ready()
     for spec in pending:
         on_done(run_chunk(spec))
 
 
-def _warm_workers(client, spec: ChunkSpec) -> None:
+def _warm_workers(client, spec: ChunkSpec, locations: tuple[str, ...] = ()) -> None:
     """Run :func:`warm_worker` once on every worker connected now (workers that join later load
     lazily in their first chunk); a failure names the worker and stops the build before any
     chunk runs."""
     workers = sorted(client.scheduler_info()["workers"])
     futures = [
-        client.submit(warm_worker, spec, workers=[w], allow_other_workers=False, pure=False, key=f"warm-{i}-{os.getpid()}")
+        client.submit(warm_worker, spec, locations, workers=[w], allow_other_workers=False, pure=False,
+                      key=f"warm-{i}-{os.getpid()}")
         for i, w in enumerate(workers)
     ]
     for w, fut in zip(workers, futures, strict=True):
@@ -578,7 +580,7 @@ def _warm_workers(client, spec: ChunkSpec) -> None:
             ) from None
 
 
-def _run_dask(pending: list[ChunkSpec], cfg: BuildConfig, on_done, on_ready) -> None:
+def _run_dask(pending: list[ChunkSpec], locations: tuple[str, ...], cfg: BuildConfig, on_done, on_ready) -> None:
     import logging
 
     from distributed import Client, LocalCluster, as_completed
@@ -607,7 +609,7 @@ def _run_dask(pending: list[ChunkSpec], cfg: BuildConfig, on_done, on_ready) -> 
         client = Client(cluster)
     try:
         _say(cfg, f"Dask dashboard: {client.dashboard_link}")
-        _warm_workers(client, pending[0])
+        _warm_workers(client, pending[0], locations)
         on_ready()
         futures = [client.submit(run_chunk, spec, key=f"chunk-{spec.split}-{spec.shard}-{os.getpid()}", pure=False) for spec in pending]
         first_error: BaseException | None = None
@@ -702,6 +704,9 @@ def build(cfg: BuildConfig) -> BuildResult:
     t0 = time.perf_counter()
     task_times = {"t_raster": 0.0, "t_labels": 0.0, "t_cpu": 0.0}
     ready = {"t": t0}  # when every worker has its inputs loaded
+    # The maps the pending samples need (a one-city build loads one city's maps).
+    where = np.asarray(samples.column("location").to_pylist(), dtype=object)
+    locations = tuple(sorted({str(x) for x in where[[i for s in pending for i in s.sample_idx]]}))
     if pending:
 
         with counting_progress("samples", enabled=not cfg.quiet) as prog:
@@ -719,9 +724,9 @@ def build(cfg: BuildConfig) -> BuildResult:
 
             try:
                 if cfg.workers == 0 and not cfg.scheduler:
-                    _run_serial(pending, on_done, on_ready)
+                    _run_serial(pending, locations, on_done, on_ready)
                 else:
-                    _run_dask(pending, cfg, on_done, on_ready)
+                    _run_dask(pending, locations, cfg, on_done, on_ready)
             except BuildError:
                 raise
             except Exception as exc:  # a whole task failed (per-sample errors never get here)

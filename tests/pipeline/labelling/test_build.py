@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -256,7 +257,7 @@ def test_a_worker_that_cannot_load_the_inputs_stops_the_build_naming_it(tmp_path
         def scheduler_info(self):
             return {"workers": {"tcp://10.0.0.7:40311": {}}}
 
-        def submit(self, fn, spec, **kw):
+        def submit(self, fn, *args, **kw):
             self.submitted.append(kw["workers"])
             return Future()
 
@@ -280,3 +281,25 @@ def test_shutdown_filter_drops_only_the_benign_heartbeat_record():
     assert not job._drop_heartbeat_error(record("Failed to communicate with scheduler during heartbeat."))
     assert job._drop_heartbeat_error(record("Unexpected exception during heartbeat. Closing worker."))
     assert job._drop_heartbeat_error(record("Compute Failed"))
+
+
+def test_warm_up_loads_the_inputs_once_and_only_the_maps_the_build_needs(mini_world, quick_build):
+    """warm_worker fills the worker cache the chunks read (devkit, rules, anchors) and indexes
+    only the locations it is given: a one-city build does not load the other city's maps."""
+    from pipeline.labelling.job import ChunkSpec, warm_worker
+    from pipeline.rulekit.loader import load_rules
+
+    _, out = quick_build
+    base = next((out / "cache").glob("base-*"))
+    rules = tuple((r.id, r.sha256) for r in load_rules(DEFAULT_RULES_DIR))
+    spec = ChunkSpec(dataroot=str(mini_world), version="v1.0-mini", split="mini_train", shard=0, sample_idx=(),
+                     tokens=(), base_dir=str(base), rules_dir=str(DEFAULT_RULES_DIR), rules_todo=rules, raster=None)
+    job._WORKER_STATE.clear()
+    try:
+        assert warm_worker(spec, ("boston-seaport",)) == os.getpid()
+        state = job._WORKER_STATE[(str(mini_world), "v1.0-mini")]
+        assert set(state["builder"].map_indexes) == {"boston-seaport"}
+        assert state["anchors"][str(base)].shape[1:] == (12, 2)
+        assert [r.id for r in next(iter(state["rules"].values()))] == [rid for rid, _ in rules]
+    finally:
+        job._WORKER_STATE.clear()
