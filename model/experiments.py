@@ -269,9 +269,9 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
     for j in pending:
         if j.cfg.model.uses_prior:
             priors.setdefault(stage1_key(j.cfg, manifest), j.cfg)
-    for key, c in priors.items():  # a cached prior without (or with another) identity record
+    for key, c in priors.items():  # cached priors are reused even with --fresh: drop stale ones
         why = identity_mismatch(prior_cache / key, stage1_identity(c, manifest))
-        if resume and why:
+        if why:
             log(f"[{name}] prior {key} in {prior_cache / key} differs ({why}); training it again")
             shutil.rmtree(prior_cache / key)
     if priors:

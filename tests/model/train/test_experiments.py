@@ -84,3 +84,19 @@ def test_finished_runs_are_reused_only_for_the_same_artifacts(tiny_artifacts, tm
     assert any("differs (dataset_id:" in line and "training it again" in line for line in logs)
     want = json.loads((other / "manifest.json").read_text())["dataset_id"]
     assert json.loads((run_dir / "run.json").read_text())["artifacts"]["dataset_id"] == want
+
+
+def test_a_cached_prior_without_identity_is_retrained_even_with_fresh(tiny_artifacts, tmp_path):
+    """Stage-1 priors are cached across runs (also with --fresh, i.e. resume=False); one whose
+    run.json records no identity (an older version wrote it) is trained again, not an error."""
+    kw = dict(out=tmp_path / "res", seeds=[0], rows=["sngp-rules"],
+              overrides=[*TINY, "stage2.epochs=1", "eval.n_qualitative=0"])
+    logs: list[str] = []
+    run_experiment("full", str(tiny_artifacts), log=logs.append, **kw)
+    (prior_dir,) = list((tmp_path / "res" / "priors").iterdir())
+    meta = json.loads((prior_dir / "run.json").read_text())
+    del meta["identity"]
+    (prior_dir / "run.json").write_text(json.dumps(meta))
+    run_experiment("full", str(tiny_artifacts), log=logs.append, resume=False, **kw)
+    assert any(f"prior {prior_dir.name}" in line and "records no identity" in line for line in logs)
+    assert "identity" in json.loads((prior_dir / "run.json").read_text())
