@@ -27,7 +27,7 @@ import numpy as np
 import shapely
 
 ROOT = Path(__file__).resolve().parents[1]
-VERSION = "v1.0-mini"  # devkit version of the benchmarked world (--version)
+VERSION = "v1.0-trainval"  # devkit version of the benchmarked world (set from --version)
 
 
 def reference_loop_labels(ctx) -> np.ndarray:

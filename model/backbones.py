@@ -76,6 +76,14 @@ def _init_weights(module: nn.Module) -> None:
             nn.init.zeros_(m.bias)
 
 
+def _shortcut(cin: int, cout: int, stride: int, bn_momentum: float) -> nn.Module:
+    """Identity, or a 1x1 projection + BN whenever the block changes the shape (torchvision's
+    ``downsample``)."""
+    if stride == 1 and cin == cout:
+        return nn.Identity()
+    return nn.Sequential(_conv(cin, cout, 1, stride), nn.BatchNorm2d(cout, momentum=bn_momentum))
+
+
 class BasicBlock(nn.Module):
     """3x3 -> 3x3 residual block (ResNet-18/34)."""
 
@@ -89,9 +97,7 @@ class BasicBlock(nn.Module):
         self.conv2 = _conv(width, cout, 3)
         self.bn2 = nn.BatchNorm2d(cout, momentum=bn_momentum)
         self.relu = nn.ReLU(inplace=True)
-        self.shortcut: nn.Module = nn.Identity()
-        if stride != 1 or cin != cout:  # projection shortcut whenever the shapes differ
-            self.shortcut = nn.Sequential(_conv(cin, cout, 1, stride), nn.BatchNorm2d(cout, momentum=bn_momentum))
+        self.shortcut = _shortcut(cin, cout, stride, bn_momentum)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = self.relu(self.bn1(self.conv1(x)))
@@ -114,9 +120,7 @@ class Bottleneck(nn.Module):
         self.conv3 = _conv(width, cout, 1)
         self.bn3 = nn.BatchNorm2d(cout, momentum=bn_momentum)
         self.relu = nn.ReLU(inplace=True)
-        self.shortcut: nn.Module = nn.Identity()
-        if stride != 1 or cin != cout:
-            self.shortcut = nn.Sequential(_conv(cin, cout, 1, stride), nn.BatchNorm2d(cout, momentum=bn_momentum))
+        self.shortcut = _shortcut(cin, cout, stride, bn_momentum)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         out = self.relu(self.bn1(self.conv1(x)))

@@ -258,22 +258,22 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
             todo.append(_Job(row, seed, cfg, root / "runs" / row.slug / f"seed{seed}"))
     manifest = open_artifacts(todo[0].cfg)
 
+    def drop_if_stale(run_dir: Path, identity: dict[str, Any], what: str) -> None:
+        why = identity_mismatch(run_dir, identity)
+        if why:
+            log(f"[{name}] {what} in {run_dir} differs ({why}); training it again")
+            shutil.rmtree(run_dir)
+
     if resume:  # a recorded run of another identity (new artifacts, changed preset) is stale
         for j in todo:
-            why = identity_mismatch(j.run_dir, run_identity(j.cfg, manifest))
-            if why:
-                log(f"[{name}] {j.row.label} seed {j.seed}: the run in {j.run_dir} differs ({why}); training it again")
-                shutil.rmtree(j.run_dir)
+            drop_if_stale(j.run_dir, run_identity(j.cfg, manifest), f"{j.row.label} seed {j.seed}: the run")
     pending = [j for j in todo if not (resume and (j.run_dir / "eval" / "metrics.json").exists())]
     priors: dict[str, Any] = {}
     for j in pending:
         if j.cfg.model.uses_prior:
             priors.setdefault(stage1_key(j.cfg, manifest), j.cfg)
     for key, c in priors.items():  # cached priors are reused even with --fresh: drop stale ones
-        why = identity_mismatch(prior_cache / key, stage1_identity(c, manifest))
-        if why:
-            log(f"[{name}] prior {key} in {prior_cache / key} differs ({why}); training it again")
-            shutil.rmtree(prior_cache / key)
+        drop_if_stale(prior_cache / key, stage1_identity(c, manifest), f"prior {key}")
     if priors:
         log(f"[{name}] stage 1: {len(priors)} distinct prior(s), {jobs} job(s)")
     for key, dt in zip(priors, _map(_stage1_job, [(c, prior_cache / k) for k, c in priors.items()], jobs),

@@ -642,8 +642,8 @@ def _install_heartbeat_filter() -> None:
 
 def _quiet_shutdown(client) -> None:
     """Before our own LocalCluster closes: a worker whose heartbeat races the scheduler's close
-    logs a benign ERROR with a traceback (dask/distributed#7105; about 1 close in 10 on a loaded
-    2-core machine). Filter exactly that record on the workers; nothing else is silenced. A
+    logs a benign ERROR with a traceback (dask/distributed#7105; seen in 3 of about 100 closes on
+    the 2-core machine, all under load). Filter exactly that record on the workers; nothing else is silenced. A
     worker already gone cannot log it, so a failed call changes nothing and is not an error."""
     import contextlib
 
@@ -705,8 +705,8 @@ def build(cfg: BuildConfig) -> BuildResult:
     task_times = {"t_raster": 0.0, "t_labels": 0.0, "t_cpu": 0.0}
     ready = {"t": t0}  # when every worker has its inputs loaded
     # The maps the pending samples need (a one-city build loads one city's maps).
-    where = np.asarray(samples.column("location").to_pylist(), dtype=object)
-    locations = tuple(sorted({str(x) for x in where[[i for s in pending for i in s.sample_idx]]}))
+    rows = np.concatenate([np.asarray(s.sample_idx, dtype=np.int64) for s in pending] or [np.zeros(0, np.int64)])
+    locations = tuple(sorted(set(samples.column("location").take(rows).to_pylist())))
     if pending:
 
         with counting_progress("samples", enabled=not cfg.quiet) as prog:

@@ -297,32 +297,14 @@ class MapBuilder:
         for r in self.roads:
             r.pts = r.path.sample(0.5)
             fwd, bwd = r.offsets(side)
-            for i, off in enumerate(fwd):
-                p = r.path.offset(off)
-                ln = Lane(
-                    self.tok(f"lane/{r.key}/f{i}"),
-                    p,
-                    p.sample(0.5),
-                    LANE_W,
-                    r.speed,
-                    road=r,
-                    block_token=r.block_fwd,
-                )
-                r.lanes_fwd.append(ln)
-                lanes[ln.token] = ln
-            for i, off in enumerate(bwd):
-                p = r.path.offset(off).reversed()
-                ln = Lane(
-                    self.tok(f"lane/{r.key}/b{i}"),
-                    p,
-                    p.sample(0.5),
-                    LANE_W,
-                    r.speed,
-                    road=r,
-                    block_token=r.block_bwd,
-                )
-                r.lanes_bwd.append(ln)
-                lanes[ln.token] = ln
+            # Forward lanes follow the road's path, backward lanes run against it.
+            for tag, offsets, block, out in (("f", fwd, r.block_fwd, r.lanes_fwd), ("b", bwd, r.block_bwd, r.lanes_bwd)):
+                for i, off in enumerate(offsets):
+                    p = r.path.offset(off) if tag == "f" else r.path.offset(off).reversed()
+                    ln = Lane(self.tok(f"lane/{r.key}/{tag}{i}"), p, p.sample(0.5), LANE_W, r.speed,
+                              road=r, block_token=block)
+                    out.append(ln)
+                    lanes[ln.token] = ln
 
         # Arms: each road end attached to a junction.
         for r in self.roads:

@@ -337,56 +337,28 @@ class Scene:
 
     def _place_static(self):
         rng, cfg = self.rng, self.cfg
-        for cp in self.wm.carparks:
+
+        def add(cp, along: float, lat: float, cat: str, yaw: float, size: tuple, attr: str | None = None) -> None:
+            """A static object at (along, lat) in the car park's frame."""
             c, s = math.cos(cp.yaw), math.sin(cp.yaw)
+            self.static.append({"id": self._new_id(), "cat": cat, "x": cp.centre[0] + along * c - lat * s,
+                                "y": cp.centre[1] + along * s + lat * c, "yaw": yaw, "size": size, "attr": attr})
+
+        for cp in self.wm.carparks:
             n_slots = int(cp.length // 2.7)
             for row in (-1, 1):
                 for i in range(n_slots):
                     if rng.random() > cfg.parked_fill:
                         continue
                     along = -cp.length / 2 + 1.35 + i * 2.7
-                    lat = row * cp.width / 4
-                    x = cp.centre[0] + along * c - lat * s
-                    y = cp.centre[1] + along * s + lat * c
                     yaw = cp.yaw + math.pi / 2 * row + (math.pi if rng.random() < 0.5 else 0)
-                    self.static.append(
-                        {
-                            "id": self._new_id(),
-                            "cat": "vehicle.car",
-                            "x": x,
-                            "y": y,
-                            "yaw": yaw,
-                            "size": (1.9, 4.4 * rng.uniform(0.95, 1.05), 1.6),
-                            "attr": "vehicle.parked",
-                        }
-                    )
+                    add(cp, along, row * cp.width / 4, "vehicle.car", yaw,
+                        (1.9, 4.4 * rng.uniform(0.95, 1.05), 1.6), "vehicle.parked")
             # Cones along the lot's entry edge and a barrier at one corner.
             for i in range(3):
-                along = -cp.length / 2 + 2.0 + i * 1.5
-                lat = cp.width / 2 - 0.6
-                self.static.append(
-                    {
-                        "id": self._new_id(),
-                        "cat": "movable_object.trafficcone",
-                        "x": cp.centre[0] + along * c - lat * s,
-                        "y": cp.centre[1] + along * s + lat * c,
-                        "yaw": cp.yaw,
-                        "size": (0.4, 0.4, 0.7),
-                        "attr": None,
-                    }
-                )
-            along, lat = cp.length / 2 - 1.5, -cp.width / 2 + 0.5
-            self.static.append(
-                {
-                    "id": self._new_id(),
-                    "cat": "movable_object.barrier",
-                    "x": cp.centre[0] + along * c - lat * s,
-                    "y": cp.centre[1] + along * s + lat * c,
-                    "yaw": cp.yaw,
-                    "size": (2.0, 0.5, 1.0),
-                    "attr": None,
-                }
-            )
+                add(cp, -cp.length / 2 + 2.0 + i * 1.5, cp.width / 2 - 0.6, "movable_object.trafficcone",
+                    cp.yaw, (0.4, 0.4, 0.7))
+            add(cp, cp.length / 2 - 1.5, -cp.width / 2 + 0.5, "movable_object.barrier", cp.yaw, (2.0, 0.5, 1.0))
 
     def _spawn_ped(self, initial: bool = False):
         rng, wm = self.rng, self.wm
