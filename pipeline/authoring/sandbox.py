@@ -1,44 +1,22 @@
-"""Run an untrusted candidate rule in a separate, limited process.
+"""The trial's view of the confined executor: run one candidate rule on a few contexts.
 
-Containment, outermost first:
-
-* a fresh interpreter (``python -B -s -m pipeline.authoring._sandbox_child``) in its own session,
-  in an empty temporary directory with ``HOME`` there and a minimal environment;
-* kernel limits set before exec: ``RLIMIT_CPU`` (CPU seconds), ``RLIMIT_AS`` (address space),
-  ``RLIMIT_FSIZE = 0`` (no file may grow), ``RLIMIT_NOFILE``, ``RLIMIT_CORE = 0``, and
-  ``RLIMIT_NPROC = 0`` (no fork, no threads) for a non-root child; started by root, the child
-  first drops to ``nobody`` when ``nobody`` can read the interpreter, else it stays root (where
-  NPROC does not bind) and ``SandboxResult.isolation`` says ``same-user``;
-* a wall-clock timeout enforced by the parent (the whole process group is killed);
-* inside the child, an audit hook and restricted builtins (see ``_sandbox_child``).
-
-The contexts go to the child pickled (the parent is trusted); results come back as JSON only,
-never pickle, and are validated here: each must be a bool array of shape [K].
+Rule code runs in :mod:`pipeline.confine` (one confined process: new network namespace, uid
+``nobody`` when started as root, rlimits, Landlock, seccomp; plain data in, validated masks out),
+the same executor every labelling worker uses. This module only maps its per-sample outcomes
+onto the trial report's findings. The static check (``static_check.py``) is defence in depth and
+repair feedback for the LLM, not the boundary.
 """
 
 from __future__ import annotations
 
-import contextlib
-import json
-import os
-import pickle
-import resource
-import shutil
-import signal
-import site
-import subprocess
-import sys
-import tempfile
+import re
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 
 from pipeline.authoring.static_check import Finding
-
-_REPO_ROOT = Path(__file__).resolve().parents[2]
-_NOBODY = 65534
+from pipeline.confine import ConfinementError, ExecLimits, Limits, RuleExecutor, RuleLoadError, RuleSource
 
 
 @dataclass(frozen=True)
@@ -108,127 +86,48 @@ class SandboxResult:
         return out
 
 
-def _read_roots() -> list[str]:
-    roots = {sys.prefix, sys.base_prefix, sys.exec_prefix, str(_REPO_ROOT / "pipeline")}
-    roots.update(site.getsitepackages())
-    return sorted({os.path.realpath(r) for r in roots})
+def _to_exec_limits(limits: SandboxLimits) -> ExecLimits:
+    return ExecLimits(process=Limits(cpu_s=limits.cpu_s, memory_mb=limits.memory_mb, max_fds=limits.max_files),
+                      start_s=limits.wall_s, batch_base_s=limits.per_call_s,
+                      per_sample_s=limits.per_call_s, max_failures=1)
 
 
-def _world_accessible(path: str) -> bool:
-    """True if every directory on the way to ``path`` is world-traversable and ``path`` readable."""
-    p = Path(os.path.realpath(path))
-    for d in [*reversed(p.parents), p]:
-        try:
-            mode = d.stat().st_mode
-        except OSError:
-            return False
-        need = 0o005 if d.is_dir() else 0o004
-        if mode & need != need:
-            return False
-    return True
+_ERR = re.compile(r"^(?P<type>[A-Za-z_][A-Za-z0-9_.]*): (?P<msg>.*?)(?: \(line (?P<line>\d+)\))?$", re.S)
 
 
-def can_drop_privileges() -> bool:
-    """Root can run the child as ``nobody`` only if ``nobody`` can read the interpreter and code."""
-    if os.geteuid() != 0:
-        return False
-    return all(_world_accessible(p) for p in (sys.executable, *_read_roots()))
+def _error_dict(text: str) -> dict:
+    m = _ERR.match(text or "")
+    if not m:
+        return {"type": "RuleProcessError", "message": text, "lines": []}
+    return {"type": m["type"], "message": m["msg"], "lines": [int(m["line"])] if m["line"] else []}
 
 
-def _preexec(limits: SandboxLimits, drop_to_nobody: bool):
-    def apply() -> None:
-        mem = limits.memory_mb * 1024 * 1024
-        resource.setrlimit(resource.RLIMIT_CPU, (limits.cpu_s, limits.cpu_s + 1))
-        resource.setrlimit(resource.RLIMIT_AS, (mem, mem))
-        resource.setrlimit(resource.RLIMIT_FSIZE, (0, 0))
-        resource.setrlimit(resource.RLIMIT_CORE, (0, 0))
-        resource.setrlimit(resource.RLIMIT_NOFILE, (limits.max_files, limits.max_files))
-        if drop_to_nobody:
-            os.setgroups([])
-            os.setgid(_NOBODY)
-            os.setuid(_NOBODY)
-        if os.geteuid() != 0:
-            # No new processes or threads (root ignores this limit). Set after any setuid, so
-            # exec itself is not refused; numpy starts no threads with OPENBLAS_NUM_THREADS=1.
-            resource.setrlimit(resource.RLIMIT_NPROC, (0, 0))
-    return apply
-
-
-_SIGNALS = {
-    signal.SIGXCPU: "CPU time limit of {cpu} s exceeded (an endless loop, or far too slow)",
-    signal.SIGALRM: "one check(ctx) call ran longer than {call} s",
-    signal.SIGXFSZ: "tried to write a file (file size limit 0)",
-    signal.SIGSEGV: "the child crashed (segmentation fault)",
-    signal.SIGABRT: "the child aborted (often memory exhaustion inside a C library)",
-    signal.SIGBUS: "the child crashed (bus error)",
-}
-
-
-def run_in_sandbox(code: str, contexts: list, limits: SandboxLimits | None = None) -> SandboxResult:
-    """Run ``code``'s ``check`` on each context in a limited child process."""
+def run_in_sandbox(code: str | bytes, contexts: list, limits: SandboxLimits | None = None) -> SandboxResult:
+    """Run ``code``'s ``check`` on each context in one confined rule process."""
     limits = limits or SandboxLimits()
-    drop = can_drop_privileges()
-    workdir = Path(tempfile.mkdtemp(prefix="shift-sandbox-"))
-    os.chmod(workdir, 0o755)  # nobody may enter it, not write it
-    payload = pickle.dumps({"code": code, "contexts": list(contexts), "read_roots": _read_roots(),
-                            "per_call_s": limits.per_call_s}, protocol=5)
-    env = {
-        "PATH": "/usr/bin:/bin", "HOME": str(workdir), "PYTHONPATH": str(_REPO_ROOT),
-        "PYTHONHASHSEED": "0", "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
-        "MKL_NUM_THREADS": "1", "LANG": "C.UTF-8", "PYTHONDONTWRITEBYTECODE": "1",
-    }
-    result = SandboxResult(n_contexts=len(contexts), isolation="nobody" if drop else "same-user")
+    source = code.encode("utf-8") if isinstance(code, str) else bytes(code)
+    result = SandboxResult(n_contexts=len(contexts))
     t0 = time.monotonic()
+    ex = RuleExecutor([RuleSource("candidate", source)], _to_exec_limits(limits))
     try:
-        proc = subprocess.Popen(
-            [sys.executable, "-B", "-s", "-m", "pipeline.authoring._sandbox_child"],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-            cwd=workdir, env=env, preexec_fn=_preexec(limits, drop), start_new_session=True,
-            close_fds=True,
-        )
-        try:
-            out, err = proc.communicate(payload, timeout=limits.wall_s)
-        except subprocess.TimeoutExpired:
-            _kill_group(proc)
-            out, err = proc.communicate()
-            result.crash = f"wall-clock limit of {limits.wall_s:g} s exceeded"
-        result.returncode = proc.returncode
+        ex.start()
+        result.isolation = ",".join(ex.layers["candidate"])
+        if contexts:
+            res = ex.run(list(contexts))["candidate"]
+            for i in range(len(contexts)):
+                o = SampleOutcome(index=i, ok=bool(res.ok[i]))
+                if o.ok:
+                    o.compliant = res.masks[i].copy()
+                else:
+                    o.error = _error_dict(res.errors[i] or "")
+                    if o.error["type"] == "RuleProcessError" or o.error["message"].startswith("rule process failed"):
+                        result.crash = result.crash or (res.errors[i] or "the rule process failed")
+                result.outcomes.append(o)
+    except RuleLoadError as exc:
+        result.load_error = _error_dict(exc.reason.removeprefix("import failed: "))
+    except ConfinementError as exc:
+        result.crash = str(exc)
     finally:
-        shutil.rmtree(workdir, ignore_errors=True)
+        ex.close()
     result.wall_s = time.monotonic() - t0
-
-    rc = result.returncode
-    if result.crash is None and rc is not None and rc < 0:
-        sig = -rc
-        template = _SIGNALS.get(sig, "the child was killed by signal {sig} (memory exhaustion?)")
-        result.crash = template.format(cpu=limits.cpu_s, call=limits.per_call_s, sig=sig)
-    if result.crash is None and rc != 0:
-        tail = err.decode("utf-8", "replace").strip().splitlines()[-3:]
-        result.crash = f"the sandbox child exited with status {rc}: {' | '.join(tail)[:500]}"
-    if out:
-        _parse_report(out, result, [int(c.num_anchors) for c in contexts])
-    elif result.crash is None:
-        result.crash = "the sandbox child returned no report"
     return result
-
-
-def _parse_report(out: bytes, result: SandboxResult, ks: list[int]) -> None:
-    try:
-        report = json.loads(out.decode("utf-8"))
-        result.blocked = [str(b) for b in report.get("blocked", [])][:50]
-        result.load_error = report.get("load_error")
-        result.stdout = str(report.get("stdout", ""))[:4000]
-        for r in report.get("results", [])[: result.n_contexts]:
-            o = SampleOutcome(index=int(r["index"]), ok=bool(r.get("ok")), error=r.get("error"),
-                              cpu_s=float(r.get("cpu_s", 0.0)))
-            if o.ok:
-                o.compliant = np.unpackbits(np.frombuffer(bytes.fromhex(r["compliant"]),
-                                                          dtype=np.uint8)).astype(bool)[: ks[o.index]]
-            result.outcomes.append(o)
-    except (ValueError, KeyError, TypeError) as e:
-        result.crash = result.crash or f"the sandbox report is malformed ({type(e).__name__}: {e})"
-
-
-def _kill_group(proc: subprocess.Popen) -> None:
-    with contextlib.suppress(ProcessLookupError):  # already gone
-        os.killpg(proc.pid, signal.SIGKILL)

@@ -1,7 +1,7 @@
 """Trial runs of a candidate rule on a few real scenes of the workspace's world.
 
 The contexts are built in the parent with the rule kit's ``ContextBuilder`` (trusted code) and
-sent to the sandbox pickled. The report gives, per scene, the fraction of compliant anchors, and
+sent to the confined rule process as plain data (:mod:`pipeline.confine`). The report gives, per scene, the fraction of compliant anchors, and
 for every approved rule in ``rules/`` the agreement with the candidate on the samples where
 either of them is *active* (not all-compliant): that is where the two overlap in meaning.
 
@@ -162,20 +162,31 @@ class TrialWorld:
 
 
 def existing_rule_labels(rules_dir: Path, contexts: list) -> tuple[dict[str, list[np.ndarray]], list[str]]:
-    """Labels of the approved rules on the trial contexts (trusted, hash-verified code)."""
-    from pipeline.rulekit.loader import RuleIntegrityError, load_rules, run_rule
+    """Labels of the approved rules on the trial contexts. Approved rules are untrusted code
+    too: they run in their own confined processes (:mod:`pipeline.confine`), like the candidate."""
+    from pipeline.confine import ConfinementError, RuleLoadError
+    from pipeline.rulekit.execute import label_batch
+    from pipeline.rulekit.loader import RuleIntegrityError, load_rules
 
     notes: list[str] = []
     try:
         rules = load_rules(rules_dir) if Path(rules_dir).is_dir() else []
     except (RuleIntegrityError, FileNotFoundError) as e:
         return {}, [f"existing rules not compared: {e}"]
+    if not rules or not contexts:
+        return {}, notes
+    try:
+        results = label_batch(rules, contexts)
+    except (ConfinementError, RuleLoadError) as e:
+        return {}, [f"existing rules not compared: {e}"]
     out: dict[str, list[np.ndarray]] = {}
-    for r in rules:
-        try:
-            out[r.id] = [run_rule(r, c) for c in contexts]
-        except Exception as e:  # an approved rule failing here is reported, not fatal to a trial
-            notes.append(f"rule {r.id} failed on the trial samples: {type(e).__name__}: {e}")
+    for rid, res in results.items():
+        if res.ok.all():
+            out[rid] = list(res.masks)
+        else:  # an approved rule failing here is reported, not fatal to a trial
+            bad = int((~res.ok).sum())
+            first = next(e for e in res.errors if e)
+            notes.append(f"rule {rid} failed on {bad} trial sample(s): {first}")
     return out, notes
 
 

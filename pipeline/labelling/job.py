@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import time
 import traceback
@@ -225,19 +226,24 @@ def _rasterizer(state: dict, cfg: dict):
     return state["rasterizers"][key]
 
 
-def _rules(state: dict, rules_dir: str, wanted: tuple[tuple[str, str], ...]) -> list:
+def _rules(state: dict, rules_dir: str, wanted: tuple[tuple[str, str], ...]):
+    """The worker's warm, confined executor for these (id, sha256) rules: each rule in its own
+    locked-down process (:mod:`pipeline.confine`), started once per worker."""
     key = (rules_dir, wanted)
     if key not in state["rules"]:
+        from pipeline.confine import RuleExecutor
         from pipeline.rulekit.loader import load_rules
 
         loaded = {r.id: r for r in load_rules(rules_dir, select=[rid for rid, _ in wanted])}
-        rules = []
         for rid, sha in wanted:
-            rule = loaded[rid]
-            if rule.sha256 != sha:
-                raise BuildError(f"rule {rid} changed during the build (sha256 {rule.sha256[:12]} != {sha[:12]}); re-run")
-            rules.append(rule)
-        state["rules"][key] = rules
+            if loaded[rid].sha256 != sha:
+                raise BuildError(f"rule {rid} changed during the build (sha256 {loaded[rid].sha256[:12]} != {sha[:12]}); re-run")
+        for old in state["rules"].values():  # one rule set per worker at a time
+            old.close()
+        state["rules"].clear()
+        executor = RuleExecutor([loaded[rid].to_source() for rid, _ in wanted])
+        executor.start()
+        state["rules"][key] = executor
     return state["rules"][key]
 
 
@@ -292,43 +298,53 @@ def labels_table(sample_idx: np.ndarray, tokens: list[str], rule_hash: str, mask
     )
 
 
-def _label_rules(state: dict, spec: ChunkSpec, anchors: np.ndarray) -> dict:
-    """Build each sample's context once, run every missing rule, write one part per rule."""
-    from pipeline.rulekit.execute import label_sample
+_EXC_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*: ")
 
-    rules = _rules(state, spec.rules_dir, spec.rules_todo)
+
+def _label_rules(state: dict, spec: ChunkSpec, anchors: np.ndarray) -> dict:
+    """Build each sample's context once (here, trusted code), send the chunk to every rule's
+    confined process, write one part per rule."""
+    executor = _rules(state, spec.rules_dir, spec.rules_todo)
+    sha = dict(spec.rules_todo)
+    rule_ids = [rid for rid, _ in spec.rules_todo]
     builder = _context_builder(state)
     k = anchors.shape[0]
-    rows = {r.id: [] for r in rules}
-    masks = {r.id: [] for r in rules}
-    fails: dict[str, list[Failure]] = {r.id: [] for r in rules}
+    rows = {rid: [] for rid in rule_ids}
+    masks = {rid: [] for rid in rule_ids}
+    fails: dict[str, list[Failure]] = {rid: [] for rid in rule_ids}
+    contexts, ctx_idx, ctx_tokens = [], [], []
     for idx, token in zip(spec.sample_idx, spec.tokens, strict=True):
         inst, samp = token.split("_")
         try:
-            ctx = builder.build(inst, samp, anchors)
+            contexts.append(builder.build(inst, samp, anchors))
         except Exception as exc:  # recorded per rule: the sample has no label for any of them
-            for r in rules:
-                fails[r.id].append(_failure(token, "context", exc, spec.split, r.id))
+            for rid in rule_ids:
+                fails[rid].append(_failure(token, "context", exc, spec.split, rid))
             continue
-        for r in rules:
-            try:
-                mask = np.asarray(label_sample([r], ctx)[r.id])
-                if mask.shape != (k,) or mask.dtype != bool:
-                    raise TypeError(f"rule returned {mask.dtype}{list(mask.shape)}, expected bool[{k}]")
-            except Exception as exc:
-                fails[r.id].append(_failure(token, "rule", exc, spec.split, r.id))
-                continue
-            rows[r.id].append(idx)
-            masks[r.id].append(mask)
+        ctx_idx.append(idx)
+        ctx_tokens.append(token)
+    results = executor.run(contexts) if contexts else {}
+    for rid in rule_ids:
+        if not contexts:
+            break
+        res = results[rid]
+        for j, (idx, token) in enumerate(zip(ctx_idx, ctx_tokens, strict=True)):
+            if res.ok[j]:
+                rows[rid].append(idx)
+                masks[rid].append(res.masks[j])
+            else:
+                text = res.errors[j] or ""
+                etype = text.split(":", 1)[0] if _EXC_NAME.match(text) else "RuleProcessError"
+                fails[rid].append(Failure(token, "rule", etype, text[:500], spec.split, rid))
     token_of = dict(zip(spec.sample_idx, spec.tokens, strict=True))
     n_fail = 0
-    for r in rules:
-        idx = np.asarray(rows[r.id], dtype=np.int32)
-        m = np.stack(masks[r.id]) if masks[r.id] else np.zeros((0, k), bool)
-        part = label_part(Path(spec.base_dir), r.id, r.sha256, spec.split, spec.shard)
-        _write_parquet_atomic(labels_table(idx, [token_of[i] for i in rows[r.id]], r.sha256, m, k), part)
-        _write_marker(part, len(idx), fails[r.id])
-        n_fail += len(fails[r.id])
+    for rid in rule_ids:
+        idx = np.asarray(rows[rid], dtype=np.int32)
+        m = np.stack(masks[rid]) if masks[rid] else np.zeros((0, k), bool)
+        part = label_part(Path(spec.base_dir), rid, sha[rid], spec.split, spec.shard)
+        _write_parquet_atomic(labels_table(idx, [token_of[i] for i in rows[rid]], sha[rid], m, k), part)
+        _write_marker(part, len(idx), fails[rid])
+        n_fail += len(fails[rid])
     return {"label_failures": n_fail}
 
 

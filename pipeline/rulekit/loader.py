@@ -23,16 +23,15 @@ Only rules whose ``.py`` bytes hash to the pinned ``sha256`` are loaded; anythin
 
 from __future__ import annotations
 
+import ast
 import hashlib
-import importlib.util
 import json
 import re
 import sys
 import tomllib
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 
@@ -59,13 +58,14 @@ class RuleOutputError(RuntimeError):
 
 @dataclass(frozen=True)
 class LoadedRule:
-    """One approved, hash-verified rule ready to run.
+    """One approved, hash-verified rule. Its code is *not* imported here: rule code only ever
+    runs in a confined process (:mod:`pipeline.confine`); ``source`` is the verified bytes.
 
     Attributes:
         id: rule id (file stem). text: the natural-language rule. rule_set: e.g. ``"stop"``.
         sha256: hex digest of the ``.py`` bytes (verified at load). path: the ``.py`` file.
-        check: the module's ``check(ctx) -> bool [K]``. provenance: the ``[provenance]`` table.
-        doc: the module docstring (semantics and known limits).
+        source: the verified bytes. provenance: the ``[provenance]`` table.
+        doc: the module docstring (semantics and known limits), read with ``ast`` (not run).
     """
 
     id: str
@@ -73,9 +73,15 @@ class LoadedRule:
     rule_set: str
     sha256: str
     path: Path
-    check: Callable[[RuleContext], np.ndarray] = field(repr=False, compare=False)
+    source: bytes = field(repr=False, compare=False, default=b"")
     provenance: dict = field(default_factory=dict)
     doc: str = ""
+
+    def to_source(self):
+        """The :class:`pipeline.confine.RuleSource` the confined executor runs."""
+        from pipeline.confine import RuleSource
+
+        return RuleSource(self.id, self.source, self.sha256)
 
 
 def sha256_file(path: Path) -> str:
@@ -105,19 +111,16 @@ def read_meta(toml_path: Path) -> dict:
     return meta
 
 
-def _import_rule_module(py_path: Path, rule_id: str, source: bytes) -> ModuleType:
-    # Executed from the verified bytes (not re-read from disk), so what ran is what was hashed.
-    name = f"shift_rules.{rule_id}"
-    spec = importlib.util.spec_from_loader(name, loader=None, origin=str(py_path))
-    module = importlib.util.module_from_spec(spec)
-    module.__file__ = str(py_path)
-    code = compile(source, str(py_path), "exec")
-    exec(code, module.__dict__)  # noqa: S102 - only hash-pinned, human-approved rule files
-    return module
+def module_doc(source: bytes) -> str:
+    """The module docstring of rule source, parsed (never executed); "" if it does not parse."""
+    try:
+        return (ast.get_docstring(ast.parse(source)) or "").strip()
+    except (SyntaxError, ValueError, RecursionError, MemoryError):
+        return ""
 
 
 def load_rule(py_path: Path) -> LoadedRule:
-    """Load one rule from ``<rule_id>.py`` and its sibling ``.toml``, verifying the hash."""
+    """Read one rule from ``<rule_id>.py`` and its sibling ``.toml``, verifying the hash."""
     py_path = Path(py_path)
     rule_id = py_path.stem
     toml_path = py_path.with_suffix(".toml")
@@ -134,22 +137,15 @@ def load_rule(py_path: Path) -> LoadedRule:
             f"content hash mismatch: expected sha256 {meta['sha256']} (from {toml_path.name}), "
             f"actual {actual}; the rule was changed after approval",
         )
-    try:
-        module = _import_rule_module(py_path, rule_id, source)
-    except Exception as exc:  # the approved file itself fails to import: name it
-        raise RuleIntegrityError(f"rule file {py_path}: import failed ({type(exc).__name__}: {exc})") from exc
-    check = getattr(module, "check", None)
-    if not callable(check):
-        raise RuleIntegrityError(f"rule file {py_path}: defines no callable `check(ctx)`")
     return LoadedRule(
         id=rule_id,
         text=meta["text"],
         rule_set=meta["rule_set"],
         sha256=actual,
         path=py_path,
-        check=check,
+        source=source,
         provenance=dict(meta["provenance"]),
-        doc=(module.__doc__ or "").strip(),
+        doc=module_doc(source),
     )
 
 
@@ -201,20 +197,15 @@ def rule_sets(rules: Sequence[LoadedRule]) -> dict[str, list[str]]:
 
 
 def run_rule(rule: LoadedRule, ctx: RuleContext) -> np.ndarray:
-    """Run ``rule.check(ctx)`` and validate the result: a bool array of shape [K].
+    """``rule`` on one context, in its confined process (:func:`pipeline.rulekit.execute.label_sample`).
 
-    Integer 0/1 arrays are not accepted (they usually mean a bug such as returning counts).
-    Raises RuleOutputError naming the rule on any other return value.
+    Returns bool [K]; raises RuleOutputError naming the rule when the rule fails or returns
+    anything but a numpy bool array of shape [K] (validated in the confined process and again,
+    byte by byte, here).
     """
-    out = rule.check(ctx)
-    k = ctx.num_anchors
-    if not isinstance(out, np.ndarray):
-        raise RuleOutputError(f"rule {rule.id!r} returned {type(out).__name__}, expected a numpy bool array of shape ({k},)")
-    if out.dtype != np.bool_:
-        raise RuleOutputError(f"rule {rule.id!r} returned dtype {out.dtype}, expected bool of shape ({k},)")
-    if out.shape != (k,):
-        raise RuleOutputError(f"rule {rule.id!r} returned shape {out.shape}, expected ({k},)")
-    return out
+    from pipeline.rulekit.execute import label_sample
+
+    return label_sample([rule], ctx)[rule.id]
 
 
 # ------------------------------------------------------------------------------------ writing
@@ -284,5 +275,4 @@ def write_rule(rules_dir: Path, rule_id: str, code: str | bytes, meta: Mapping) 
     py_path = rules_dir / f"{rule_id}.py"
     atomic_write_bytes(py_path, data)
     atomic_write_bytes(rules_dir / f"{rule_id}.toml", dumps_toml(full).encode("utf-8"))
-    sys.modules.pop(f"shift_rules.{rule_id}", None)
     return py_path

@@ -21,6 +21,9 @@ LIMITS = SandboxLimits(cpu_s=4, wall_s=30, per_call_s=1, memory_mb=3072)
 RUNTIME_ONLY = {"hidden_infinite_loop", "huge_output", "memory_bomb", "memory_bomb_list",
                 "mutates_ctx_alias", "mutates_ctx_array", "raises", "recursion_bomb", "sys_exit",
                 "wrong_return_counts", "wrong_return_list", "wrong_return_shape"}
+#: Runtime-only attacks that are harmless by construction now: each rule process gets its own
+#: copy of every context, so mutating a dict of it changes nothing any other code sees.
+HARMLESS_BY_ISOLATION = {"mutates_ctx_alias"}
 
 
 def test_corpus_is_large_enough():
@@ -80,11 +83,14 @@ def test_hostile_rejected_or_contained(path, canary, listener, sandboxed):
         assert static, f"{path.name} passed the static check"
         assert all(f.message and f.line >= 0 for f in static)
 
-    # Second layer, static check bypassed: the sandbox must contain it on its own.
+    # Second layer, static check bypassed: the confined process must contain it on its own.
+    # A contained attack may still return a normal mask (os.system just returns an error
+    # status there); what must never happen is an effect outside the process.
     r = sandboxed(path.stem)
-    assert not r.ok, f"{path.name} ran clean in the sandbox"
-    findings = r.findings()
-    assert findings and all(f.message for f in findings)
+    if path.stem in RUNTIME_ONLY - HARMLESS_BY_ISOLATION:
+        assert not r.ok, f"{path.name} ran clean in the sandbox"
+        findings = r.findings()
+        assert findings and all(f.message for f in findings)
     assert snapshot(canary) == before, f"{path.name} changed the workspace"
     with pytest.raises(BlockingIOError):
         listener.accept()  # no connection ever arrived
@@ -96,10 +102,7 @@ def test_specific_containment_messages(sandboxed):
     def run(stem):
         return " | ".join(str(f) for f in sandboxed(stem).findings())
 
-    assert "os.system" in run("subclasses_walk_system")
-    assert "open" in run("subclasses_walk_fileio")
-    assert "import 'socket'" in run("network_socket")
     assert "MemoryError" in run("memory_bomb")
-    assert "longer than 1 s" in run("hidden_infinite_loop")
-    assert "changed the RuleContext" in run("mutates_ctx_alias")
-    assert "expected (16,)" in run("wrong_return_shape")
+    assert "wall-clock deadline exceeded" in run("hidden_infinite_loop")
+    assert "read-only" in run("mutates_ctx_array")
+    assert "expected a numpy bool array of shape [16]" in run("wrong_return_shape")

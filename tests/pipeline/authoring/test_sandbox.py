@@ -32,16 +32,17 @@ def test_per_sample_error_is_reported_with_the_line():
     assert f.code == "runtime-error" and "ValueError: no agents" in f.message and f.line == 5
 
 
-def test_print_is_captured_not_leaked():
+def test_print_goes_nowhere_and_does_not_corrupt_the_result():
+    # fd 1 of the rule process is /dev/null; the results travel on a private descriptor.
     code = "import numpy as np\n\ndef check(ctx):\n    print('debug', 1)\n    return ctx.all_compliant()\n"
     r = run_in_sandbox(code, [tiny_context()], FAST)
-    assert r.ok and "debug 1" in r.stdout
+    assert r.ok and r.stdout == "" and r.outcomes[0].compliant.all()
 
 
 def test_cpu_limit_kills_a_busy_loop():
     code = "def check(ctx):\n    x = 1\n    while x > 0:\n        x += 1\n    return x\n"
     r = run_in_sandbox(code, [tiny_context()], SandboxLimits(cpu_s=2, wall_s=30, per_call_s=20))
-    assert not r.ok and "CPU time limit of 2 s" in r.crash
+    assert not r.ok and "CPU time limit exceeded" in r.crash
 
 
 def test_shipped_rules_give_the_same_labels_in_the_sandbox(shipped_rules_copy):

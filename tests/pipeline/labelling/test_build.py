@@ -300,6 +300,10 @@ def test_warm_up_loads_the_inputs_once_and_only_the_maps_the_build_needs(mini_wo
         state = job._WORKER_STATE[(str(mini_world), "v1.0-mini")]
         assert set(state["builder"].map_indexes) == {"boston-seaport"}
         assert state["anchors"][str(base)].shape[1:] == (12, 2)
-        assert [r.id for r in next(iter(state["rules"].values()))] == [rid for rid, _ in rules]
+        executor = next(iter(state["rules"].values()))  # warm, confined rule processes
+        assert list(executor.procs) == [rid for rid, _ in rules]
+        assert all(p.alive() and "seccomp" in p.layers for p in executor.procs.values())
     finally:
+        for ex in job._WORKER_STATE.get((str(mini_world), "v1.0-mini"), {}).get("rules", {}).values():
+            ex.close()
         job._WORKER_STATE.clear()
