@@ -86,12 +86,40 @@ def _timeit(fn, reps: int = 1) -> float:
     return best
 
 
-def bench_rules(dataroot: str, n_samples: int, k: int) -> dict:
+def _inprocess_checks(rules) -> dict:
+    """Bench-only baseline: the shipped rules' ``check`` functions executed in *this* process,
+    as every labelling worker did before the confined executor. Never used outside bench/."""
+    checks = {}
+    for r in rules:
+        module: dict = {"__name__": f"bench_inprocess_{r.id}"}
+        exec(compile(r.source, str(r.path), "exec"), module)  # noqa: S102 - shipped rules, bench only
+        checks[r.id] = module["check"]
+    return checks
+
+
+def _children_cpu_s(executor) -> float:
+    """CPU seconds (user + system) used so far by the executor's live rule processes."""
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for p in executor.procs.values():
+        if p.proc is None:
+            continue
+        with open(f"/proc/{p.proc.pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
+def bench_rules(dataroot: str, n_samples: int, k: int, batch: int = 64) -> dict:
+    """Per-sample labelling cost: context build, the rules in-process (the old way, baseline),
+    and the rules in the confined executor (the build's way, batches of ``batch``), on the same
+    contexts in the same run. The confined cost is CPU time: this process's (packing,
+    validation) plus the rule processes' (unpacking, the rules)."""
+    from pipeline.confine import RuleExecutor
     from pipeline.labelling.anchors import cover_exactly_k
     from pipeline.labelling.job import load_devkit
     from pipeline.labelling.samples import collect_samples
     from pipeline.rulekit.context import ContextBuilder
-    from pipeline.rulekit.execute import label_sample
     from pipeline.rulekit.loader import DEFAULT_RULES_DIR, load_rules
 
     nusc, helper = load_devkit(dataroot, VERSION)
@@ -102,18 +130,21 @@ def bench_rules(dataroot: str, n_samples: int, k: int) -> dict:
     pick = rng.choice(len(tab), size=min(n_samples, len(tab)), replace=False)
     builder = ContextBuilder(nusc, helper, map_indexes=None)
     rules = load_rules(DEFAULT_RULES_DIR)
+    checks = _inprocess_checks(rules)
     t_ctx = t_rules = t_loop = t_vec = 0.0
     per_rule = {r.id: 0.0 for r in rules}
     agree = 0
+    contexts, inproc = [], []
     for i in pick:
         inst, samp = tab.instance_token[i], tab.sample_token[i]
         t0 = time.perf_counter()
         ctx = builder.build(inst, samp, anchors)
         t1 = time.perf_counter()
-        for r in rules:
+        labels = {}
+        for rid, check in checks.items():
             s = time.perf_counter()
-            label_sample([r], ctx)
-            per_rule[r.id] += time.perf_counter() - s
+            labels[rid] = check(ctx)
+            per_rule[rid] += time.perf_counter() - s
         t2 = time.perf_counter()
         loop = reference_loop_labels(ctx)
         t3 = time.perf_counter()
@@ -124,11 +155,33 @@ def bench_rules(dataroot: str, n_samples: int, k: int) -> dict:
         t_rules += t2 - t1
         t_loop += t3 - t2
         t_vec += t4 - t3
+        contexts.append(ctx)
+        inproc.append(labels)
     n = len(pick)
+    # The build's context: no paths/footprints in the parent (the rule processes build them).
+    lean = ContextBuilder(nusc, helper, map_indexes=builder.map_indexes, geometry=False)
+    t0 = time.perf_counter()
+    for i in pick:
+        lean.build(tab.instance_token[i], tab.sample_token[i], anchors)
+    t_lean = time.perf_counter() - t0
+    with RuleExecutor([r.to_source() for r in rules]) as ex:
+        ex.run(contexts[:2])  # maps sent and indexed once per process, as in a warm worker
+        c0, k0, w0 = time.thread_time(), _children_cpu_s(ex), time.perf_counter()
+        confined = [ex.run(contexts[s: s + batch]) for s in range(0, n, batch)]
+        parent_s, child_s = time.thread_time() - c0, _children_cpu_s(ex) - k0
+        wall_s = time.perf_counter() - w0
+    same = 0
+    for b, res in enumerate(confined):
+        for j in range(len(next(iter(res.values())).ok)):
+            i = b * batch + j
+            same += int(all(res[rid].ok[j] and np.array_equal(res[rid].masks[j], inproc[i][rid]) for rid in checks))
     return {
         "n": n, "K": anchors.shape[0], "ctx_ms": 1e3 * t_ctx / n, "rules_ms": 1e3 * t_rules / n,
         "loop_ms": 1e3 * t_loop / n, "vec_ms": 1e3 * t_vec / n, "agree": agree,
         "per_rule_ms": {r: 1e3 * v / n for r, v in per_rule.items()},
+        "confined_parent_ms": 1e3 * parent_s / n, "confined_children_ms": 1e3 * child_s / n,
+        "confined_wall_ms": 1e3 * wall_s / n, "confined_same": same, "batch": batch,
+        "ctx_lean_ms": 1e3 * t_lean / n,
         "anchors": anchors,
     }
 
@@ -205,7 +258,9 @@ def main() -> None:
     warm = [a / b for a, b in zip(col(1, "chunks"), col(2, "chunks"), strict=True)]
     oneshot = [a / b for a, b in zip(col(1, "oneshot"), col(2, "oneshot"), strict=True)]
     n_built = workers[1][0]["samples"]
-    full_ms = rules["ctx_ms"] + rules["rules_ms"]
+    inproc_ms = rules["ctx_ms"] + rules["rules_ms"]
+    confined_rules_ms = rules["confined_parent_ms"] + rules["confined_children_ms"]
+    full_ms = rules["ctx_lean_ms"] + confined_rules_ms  # what a build pays per sample, all CPUs summed
     scale = 415 / rules["K"]
     # Projection: 32k samples x 4 rules x 415 anchors on 2 workers at the measured 2-worker scaling.
     n_proj = 32_000
@@ -228,8 +283,13 @@ def main() -> None:
         "| --- | --- | --- |",
         f"| reference loop (R1 points `within` + R2 stop-line `intersects`, per anchor, per point) | {rules['loop_ms']:.1f} | 1.0x |",
         f"| same R1 & R2, shapely 2 arrays + STRtree (outputs equal on {rules['agree']}/{rules['n']} samples) | {rules['vec_ms']:.2f} | {rules['loop_ms'] / rules['vec_ms']:.0f}x |",
-        f"| our 4 rules (context build {rules['ctx_ms']:.1f} ms + rules {rules['rules_ms']:.1f} ms) | {full_ms:.1f} | {rules['loop_ms'] / full_ms:.1f}x |",
-        f"| our 4 rules, rules only (context shared with the raster-free stages) | {rules['rules_ms']:.1f} | {rules['loop_ms'] / rules['rules_ms']:.1f}x |",
+        f"| our 4 rules in-process (context build {rules['ctx_ms']:.1f} ms + rules {rules['rules_ms']:.1f} ms; the pre-confinement baseline, bench only) | {inproc_ms:.1f} | {rules['loop_ms'] / inproc_ms:.1f}x |",
+        f"| our 4 rules confined, as the build runs them (context without paths/footprints {rules['ctx_lean_ms']:.1f} ms + packing/validation {rules['confined_parent_ms']:.1f} ms + rule processes {rules['confined_children_ms']:.1f} ms CPU, batches of {rules['batch']}) | {full_ms:.1f} | {rules['loop_ms'] / full_ms:.1f}x |",
+        "",
+        f"Confinement overhead: rules {rules['rules_ms']:.1f} ms in-process vs {confined_rules_ms:.1f} ms CPU confined "
+        f"({confined_rules_ms / rules['rules_ms']:.2f}x; whole labelling {full_ms / inproc_ms:.2f}x); confined labels identical to "
+        f"the in-process ones on {rules['confined_same']}/{rules['n']} samples (every rule). The 4 rule processes of a worker run "
+        f"concurrently: wall {rules['confined_wall_ms']:.1f} ms / sample on this machine's 2 vCPUs.",
         "",
         "Per rule (ms / sample): " + ", ".join(f"{r} {v:.2f}" for r, v in rules["per_rule_ms"].items()),
         "",
@@ -271,7 +331,8 @@ def main() -> None:
         "",
         "## Projection to nuScenes scale (32k samples x 4 rules x 415 anchors, 2 workers)",
         "",
-        f"- labels: {n_proj} x {full_ms * scale:.1f} ms (linear in K from K = {rules['K']}) = {lab_s / 60:.1f} min on one core;",
+        f"- labels (confined): {n_proj} x {full_ms * scale:.1f} ms CPU (linear in K from K = {rules['K']}) = {lab_s / 60:.1f} min on one core "
+        f"(in-process, the old way: {n_proj * inproc_ms * scale / 6e4:.1f} min);",
         f"- cpu rasters (fast renderer): {n_proj} x {ras_ms:.2f} ms = {ras_s / 60:.1f} min on one core;",
         f"- on 2 workers at the measured chunk-stage scaling {par:.2f}x, plus the measured start-up {start_s:.1f} s: "
         f"**{((lab_s + ras_s) / par + start_s) / 60:.1f} min** (target <= 10 min). The per-sample costs here come from "

@@ -91,10 +91,54 @@ def _wkb(geoms) -> list[bytes]:
 def _geoms(wkb: list[bytes]) -> np.ndarray:
     import shapely
 
-    out = np.empty(len(wkb), dtype=object)
-    if wkb:
-        out[:] = list(shapely.from_wkb(np.array(wkb, dtype=object)))
-    return out
+    if not wkb:
+        return np.empty(0, dtype=object)
+    return shapely.from_wkb(np.array(wkb, dtype=object))
+
+
+class _LazyGeoms:
+    """Builds a context's paths / swept footprints on first access (then cached), inside the
+    rule process, with the rule kit's own functions from the path points and headings the
+    parent sent (bit-identical inputs, so identical geometries). Most rules never touch the
+    footprints; sending 415 of them as WKB to every rule process was most of the
+    confinement's cost."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, objtype=None):
+        if obj is None:
+            return self
+        d = obj.__dict__
+        v = d.get("_built_" + self.name)
+        if v is None:
+            from pipeline.rulekit import geometry as geo
+
+            pts, headings = d["_path_points"], d["_path_headings"]
+            if self.name == "paths":
+                v = geo.linestrings(pts)
+            else:
+                size = d["agent"].size
+                v = geo.swept_footprints(pts, headings, float(size[1]), float(size[0]))
+            v = np.asarray(v, dtype=object)
+            v.flags.writeable = False
+            d["_built_" + self.name] = v
+        return v
+
+
+def _confined_context_class():
+    from pipeline.rulekit.api import RuleContext
+
+    class ConfinedRuleContext(RuleContext):
+        """A RuleContext rebuilt from plain data, geometries decoded lazily."""
+
+        footprints = _LazyGeoms("footprints")
+        paths = _LazyGeoms("paths")
+
+    return ConfinedRuleContext
+
+
+_CONTEXT_CLASS = None
 
 
 def _plain_extras(extras: Mapping) -> dict:
@@ -109,8 +153,18 @@ def _plain_extras(extras: Mapping) -> dict:
 
 
 def pack_context(ctx) -> dict:
-    """A RuleContext as plain data (arrays, strings, WKB)."""
+    """A RuleContext as plain data (arrays, strings, WKB). Paths and footprints are not sent:
+    the rule process rebuilds them from the path points and headings (``build_from_parts``
+    puts both in ``extras``; for a context made some other way they are derived here the same
+    way)."""
+    from pipeline.rulekit import geometry as geo
+
     a, t = ctx.agents, ctx.agent
+    pts = ctx.extras.get("path_points")
+    headings = ctx.extras.get("path_headings")
+    if pts is None or headings is None:
+        pts = geo.with_origin(np.asarray(ctx.anchors_global, dtype=float), np.asarray(t.xy, dtype=float))
+        headings = geo.point_headings(pts, float(t.yaw))
     agents = {f: np.array(getattr(a, f)) for f in a.__dataclass_fields__ if f != "boxes"}
     agents["instance_tokens"] = [str(x) for x in a.instance_tokens]
     agents["categories"] = [str(x) for x in a.categories]
@@ -128,16 +182,20 @@ def pack_context(ctx) -> dict:
         "agent": target, "agents": agents, "times": np.array(ctx.times, dtype=float),
         "anchors_local": np.array(ctx.anchors_local, dtype=float),
         "anchors_global": np.array(ctx.anchors_global, dtype=float),
-        "paths": _wkb(ctx.paths), "footprints": _wkb(ctx.footprints),
+        # paths and footprints are rebuilt in the rule process from these (see _LazyGeoms)
+        "path_points": np.array(pts, dtype=float),
+        "path_headings": np.array(headings, dtype=float),
         "extras": _plain_extras(ctx.extras),
     }
 
 
 def unpack_context(d: Mapping, map_index):
-    """Rebuild the RuleContext inside the rule process (arrays read-only)."""
+    """Rebuild the RuleContext inside the rule process (arrays read-only, the footprints and
+    paths decoded on first access)."""
+    global _CONTEXT_CLASS
     import shapely
 
-    from pipeline.rulekit.api import Agents, RuleContext, TargetAgent
+    from pipeline.rulekit.api import Agents, TargetAgent
 
     def ro(x):
         if isinstance(x, np.ndarray):
@@ -152,12 +210,16 @@ def unpack_context(d: Mapping, map_index):
     t = dict(d["agent"])
     t["box"] = shapely.from_wkb(t["box"])
     target = TargetAgent(**{k: ro(v) for k, v in t.items()})
-    return RuleContext(
+    if _CONTEXT_CLASS is None:
+        _CONTEXT_CLASS = _confined_context_class()
+    ctx = object.__new__(_CONTEXT_CLASS)
+    ctx.__dict__.update(
         location=d["location"], drives_on_left=d["drives_on_left"], map=map_index, agent=target,
         agents=agents, times=ro(d["times"]), anchors_local=ro(d["anchors_local"]),
-        anchors_global=ro(d["anchors_global"]), paths=ro(_geoms(d["paths"])),
-        footprints=ro(_geoms(d["footprints"])), extras={k: ro(v) for k, v in d["extras"].items()},
+        anchors_global=ro(d["anchors_global"]), extras={k: ro(v) for k, v in d["extras"].items()},
+        _path_points=ro(d["path_points"]), _path_headings=ro(d["path_headings"]),
     )
+    return ctx
 
 
 # ---------------------------------------------------------------------------- child -> parent
@@ -210,7 +272,7 @@ def parse_result(payload: bytes, n: int, k: int) -> BatchResult:
     failed = int(status.sum())
     tail = payload[n + n * k:]
     texts = tail.split(b"\x00") if failed else []
-    if failed and len(texts) != failed or not failed and tail:
+    if failed and (len(texts) != failed or not all(texts)) or not failed and tail:
         raise ProtocolError(f"{len(texts) if failed else len(tail)} error texts for {failed} failed samples")
     it = iter(texts)
     errors = [escape_text(next(it).decode("utf-8", "replace")) if s else None for s in status]

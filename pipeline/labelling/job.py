@@ -213,7 +213,8 @@ def _context_builder(state: dict):
     if state["builder"] is None:
         from pipeline.rulekit.context import ContextBuilder
 
-        state["builder"] = ContextBuilder(state["nusc"], state["helper"], map_indexes=None)
+        # No paths/footprints here: the rule processes build them (pipeline.confine.wire).
+        state["builder"] = ContextBuilder(state["nusc"], state["helper"], map_indexes=None, geometry=False)
     return state["builder"]
 
 

@@ -126,8 +126,13 @@ def select_agents(agents: Agents, mask: np.ndarray) -> Agents:
 
 def build_from_parts(location: str, map_index: MapIndex, agent: TargetAgent, agents: Agents,
                      anchors_local: np.ndarray, times: np.ndarray | None = None,
-                     left_hand: bool | None = None, extras: Mapping | None = None) -> RuleContext:
-    """A RuleContext from parts: anchors → global, paths, footprints (vectorised over K)."""
+                     left_hand: bool | None = None, extras: Mapping | None = None,
+                     geometry: bool = True) -> RuleContext:
+    """A RuleContext from parts: anchors → global, paths, footprints (vectorised over K).
+
+    ``geometry=False`` leaves ``paths`` and ``footprints`` as None: for contexts that only go to
+    the confined executor, which rebuilds both in the rule process from ``extras["path_points"]``
+    and ``extras["path_headings"]`` (:mod:`pipeline.confine.wire`)."""
     anchors_local = np.asarray(anchors_local, dtype=float)
     if anchors_local.ndim != 3 or anchors_local.shape[2] != 2:
         raise ValueError(f"anchors_local must be [K, T, 2], got {anchors_local.shape}")
@@ -135,8 +140,9 @@ def build_from_parts(location: str, map_index: MapIndex, agent: TargetAgent, age
     anchors_global = geo.local_to_global(anchors_local, agent.xy, agent.yaw)
     pts = geo.with_origin(anchors_global, agent.xy)
     headings = geo.point_headings(pts, agent.yaw)
-    paths = geo.linestrings(pts)
-    footprints = geo.swept_footprints(pts, headings, float(agent.size[1]), float(agent.size[0]))
+    paths = geo.linestrings(pts) if geometry else None
+    footprints = (geo.swept_footprints(pts, headings, float(agent.size[1]), float(agent.size[0]))
+                  if geometry else None)
     ex = {"path_points": pts, "path_headings": headings}
     ex.update(extras or {})
     return RuleContext(
@@ -169,7 +175,8 @@ class ContextBuilder:
     """
 
     def __init__(self, nusc, helper, map_indexes: dict[str, MapIndex] | None = None,
-                 cache_samples: int = 8):
+                 cache_samples: int = 8, geometry: bool = True):
+        self.geometry = geometry  # False: contexts for the confined executor (see build_from_parts)
         self.nusc = nusc
         self.helper = helper
         self.map_indexes: dict[str, MapIndex] = dict(map_indexes or {})
@@ -261,4 +268,5 @@ class ContextBuilder:
             location, self.map_index(location), self.target(instance_token, sample_token),
             select_agents(agents, keep), anchors_local,
             extras={"timestamp_us": self.nusc.get("sample", sample_token)["timestamp"]},
+            geometry=self.geometry,
         )
