@@ -14,8 +14,10 @@ _err = Console(stderr=True)
 
 
 def _fail(msg: str) -> None:
-    _err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
-    raise typer.Exit(code=1)
+    """One line on stderr and exit 2 (bad input or a condition the user can fix); see
+    README, "Exit codes"."""
+    _err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True, markup=True)
+    raise typer.Exit(code=2)
 
 
 def build(
@@ -35,6 +37,7 @@ def build(
     chunk_size: int = typer.Option(64, "--chunk-size", help="Samples per Dask task (and per raster shard / labels part)."),
     limit: int = typer.Option(None, "--limit", help="Only N prediction tokens of each split, evenly strided over its scenes (quick builds)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
+    max_rule_failures: float = typer.Option(0.01, "--max-rule-failures", min=0.0, max=1.0, help="Stop before publishing the dataset when a rule fails (raises, times out, returns a wrong mask) on more than this fraction of the samples."),
 ) -> None:
     """Label every anchor of every prediction sample with the approved rules and write the training artifacts.
 
@@ -63,11 +66,16 @@ def build(
         chunk_size=chunk_size,
         limit=limit,
         quiet=quiet,
+        max_rule_failures=max_rule_failures,
     )
     try:
         result = run_build(cfg)
     except BuildError as exc:
         _fail(str(exc))
+    except KeyboardInterrupt:
+        _err.print(f"interrupted: finished chunks are kept in {out}/cache/; re-run the same command to resume",
+                   highlight=False)
+        raise typer.Exit(code=130) from None
     m = result.manifest
     c = m["counts"]
     eps = m["anchors"]["epsilon"]

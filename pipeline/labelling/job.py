@@ -29,6 +29,7 @@ the build with one error naming it, and the manifest's timings separate that sta
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import re
@@ -96,6 +97,9 @@ class BuildConfig:
     standstill_anchor: bool = True
     limit: int | None = None  # N strided tokens of each split (quick builds, tests, benches)
     quiet: bool = False
+    #: A rule that fails (raises, times out, returns garbage) on more than this fraction of the
+    #: samples stops the build before the dataset is published (its labels would be mostly holes).
+    max_rule_failures: float = 0.01
 
 
 @dataclass(frozen=True)
@@ -678,12 +682,82 @@ def _link(src: Path, dst: Path) -> None:
         shutil.copy2(src, dst)
 
 
+def _check_numbers(cfg: BuildConfig) -> None:
+    """Every numeric setting, before anything starts (a negative worker count would start a
+    cluster with no workers and wait forever)."""
+    bad = []
+    if cfg.workers is not None and cfg.workers < 0:
+        bad.append(f"--workers {cfg.workers} (use 0 for in-process, or a positive count)")
+    if cfg.chunk_size < 1:
+        bad.append(f"--chunk-size {cfg.chunk_size} (must be >= 1)")
+    if cfg.anchors_k < 1:
+        bad.append(f"--anchors-k {cfg.anchors_k} (must be >= 1)")
+    if cfg.limit is not None and cfg.limit < 1:
+        bad.append(f"--limit {cfg.limit} (must be >= 1; leave it out for every token)")
+    if cfg.max_cover < 1:
+        bad.append(f"max_cover {cfg.max_cover} (must be >= 1)")
+    if not 0.0 <= cfg.max_rule_failures <= 1.0:
+        bad.append(f"--max-rule-failures {cfg.max_rule_failures} (a fraction in [0, 1])")
+    if bad:
+        raise BuildError("invalid setting(s): " + "; ".join(bad))
+
+
+@contextlib.contextmanager
+def build_lock(out: Path):
+    """One build per output directory at a time: an exclusive ``flock`` on OUT/.build.lock,
+    released by the kernel when the holder exits (a killed build leaves no stale lock)."""
+    import fcntl
+
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise BuildError(f"--out {out} exists and is not a directory; pass a directory") from None
+    except OSError as exc:
+        raise BuildError(f"cannot create --out {out}: {exc.strerror}; pass a writable directory") from None
+    if not out.is_dir():
+        raise BuildError(f"--out {out} exists and is not a directory; pass a directory")
+    try:
+        fh = open(out / ".build.lock", "a+")  # noqa: SIM115 - held for the whole build
+    except OSError as exc:
+        raise BuildError(f"cannot write in --out {out} ({exc.strerror}); pass a writable directory") from None
+    try:
+        fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        fh.seek(0)
+        holder = fh.read().strip() or "?"
+        fh.close()
+        raise BuildError(f"another build is running on --out {out} (pid {holder}); wait for it to finish "
+                         "or use another --out") from None
+    try:
+        fh.seek(0)
+        fh.truncate()
+        fh.write(str(os.getpid()))
+        fh.flush()
+        yield
+    finally:
+        # A build that wrote nothing (bad input found late) leaves nothing behind.
+        if [p.name for p in out.iterdir()] == [".build.lock"]:
+            (out / ".build.lock").unlink(missing_ok=True)
+            if created:
+                with contextlib.suppress(OSError):
+                    out.rmdir()
+        fh.close()
+
+
 def build(cfg: BuildConfig) -> BuildResult:
     """Run the whole build; returns the dataset directory. Raises BuildError on bad input."""
     t_start = time.perf_counter()
-    timings: dict[str, float] = {}
-    dataroot, rules_dir, rules = _validate_inputs(cfg)
+    _check_numbers(cfg)
+    validated = _validate_inputs(cfg)
     raster = get_preset(cfg.raster, cfg.renderer)
+    with build_lock(Path(cfg.out).resolve()):  # nothing is written before the inputs are checked
+        return _build_locked(cfg, validated, raster, t_start)
+
+
+def _build_locked(cfg: BuildConfig, validated, raster: RasterConfig, t_start: float) -> BuildResult:
+    timings: dict[str, float] = {}
+    dataroot, rules_dir, rules = validated
     identity = dataroot_identity(dataroot, cfg.version)
     pkl_sha = None
     if cfg.anchors_pkl:
@@ -792,6 +866,7 @@ def _assemble(cfg, out, ds_dir, base_dir, samples, aset, rules, raster, identity
             _link(lp, tmp / labels_part_path(split, r.id, shard))
             label_rows[r.id] = label_rows.get(r.id, 0) + json.loads(marker_of(lp).read_text())["rows"]
             failures += _marker_failures(lp)
+    _check_rule_failures(cfg, rules, failures, samples.num_rows, tmp, base_dir)
     _write_parquet_atomic(failures_table(failures), tmp / "failures.parquet")
     roles = samples.column("role").to_pylist()
     timings["total"] = time.perf_counter() - t_start
@@ -823,10 +898,38 @@ def _assemble(cfg, out, ds_dir, base_dir, samples, aset, rules, raster, identity
         },
     }
     atomic_write_json(tmp / "manifest.json", manifest)
+    if (ds_dir / "manifest.json").exists():  # published meanwhile: never replace a complete dataset
+        shutil.rmtree(tmp)
+        return json.loads((ds_dir / "manifest.json").read_text())
     if ds_dir.exists():  # an incomplete earlier assembly (no manifest): replace it
         shutil.rmtree(ds_dir)
     os.replace(tmp, ds_dir)
     return manifest
+
+
+def _check_rule_failures(cfg: BuildConfig, rules, failures: list[Failure], n_samples: int,
+                         tmp: Path, base_dir: Path) -> None:
+    """Stop before publishing when a rule failed on more than ``max_rule_failures`` of the
+    samples: its missing labels would silently thin the training signal."""
+    by_rule: dict[str, list[Failure]] = {}
+    for f in failures:
+        if f.rule and f.stage in ("rule", "context"):
+            by_rule.setdefault(f.rule, []).append(f)
+    bad = []
+    for r in rules:
+        fs = by_rule.get(r.id, [])
+        if n_samples and len(fs) / n_samples > cfg.max_rule_failures:
+            first = fs[0]
+            bad.append(f"rule {r.id} failed on {len(fs)} of {n_samples} samples "
+                       f"({len(fs) / n_samples:.1%}; first: {first.stage} {first.error_type}: "
+                       f"{first.message[:160]})")
+    if bad:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise BuildError(
+            "; ".join(bad) + f" -- more than --max-rule-failures {cfg.max_rule_failures:.1%}. Nothing was "
+            f"published; the finished chunks stay in {base_dir}. Fix the rule and re-approve it "
+            "(`shift-rules pin <id> --reviewer NAME`), leave it out (--rules), or accept the gaps "
+            "with a larger --max-rule-failures")
 
 
 def _rule_sets(rules) -> dict[str, list[str]]:

@@ -192,6 +192,6 @@ def test_cli_rejects_an_unknown_renderer(mini_world, tmp_path):
     out = tmp_path / "out"
     res = CliRunner().invoke(app, ["build", "--dataroot", str(mini_world), "--out", str(out), "--renderer", "opengl",
                                    "--workers", "0", "--quiet"])
-    assert res.exit_code == 1
+    assert res.exit_code == 2
     assert "unknown raster renderer 'opengl'" in res.output
     assert not out.exists() or not any(out.iterdir())

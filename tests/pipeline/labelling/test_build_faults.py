@@ -1,0 +1,71 @@
+"""Build faults that used to hang, race or pass silently: numeric flags, one build per --out,
+a published dataset never replaced."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from pipeline.cli.label import app
+from pipeline.labelling.job import BuildConfig, build, build_lock
+from pipeline.labelling.manifest import BuildError
+
+
+def _invoke(mini_world: Path, out: Path, *extra: str):
+    return CliRunner().invoke(app, ["build", "--dataroot", str(mini_world), "--version", "v1.0-mini",
+                                    "--out", str(out), "--raster", "test", "--limit", "16", "--anchors-k", "4",
+                                    "--quiet", *extra])
+
+
+@pytest.mark.parametrize("flag, value, needle", [
+    ("--workers", "-2", "--workers -2"),
+    ("--chunk-size", "0", "--chunk-size 0"),
+    ("--limit", "-1", "--limit -1"),
+])
+def test_bad_numbers_are_one_line_and_exit_2(mini_world, tmp_path, flag, value, needle):
+    out = tmp_path / "o"
+    res = _invoke(mini_world, out, flag, value, *(["--workers", "0"] if flag != "--workers" else []))
+    assert res.exit_code == 2, res.output
+    assert needle in res.output and "Traceback" not in res.output
+    assert not out.exists()
+
+
+def test_out_that_is_a_file_is_one_line(mini_world, tmp_path):
+    out = tmp_path / "file"
+    out.write_text("not a directory")
+    res = _invoke(mini_world, out, "--workers", "0")
+    assert res.exit_code == 2 and "not a directory" in res.output and "Traceback" not in res.output
+    assert out.read_text() == "not a directory"
+
+
+def test_second_build_on_the_same_out_is_refused_while_the_first_runs(mini_world, tmp_path):
+    out = tmp_path / "o"
+    with build_lock(out.resolve()):  # a build in progress (this process holds the lock)
+        res = _invoke(mini_world, out, "--workers", "0")
+    assert res.exit_code == 2, res.output
+    assert "another build is running" in res.output
+    # the lock is released with its holder: the same command now runs
+    res = _invoke(mini_world, out, "--workers", "0")
+    assert res.exit_code == 0, res.output
+
+
+def test_a_published_dataset_is_never_replaced(mini_world, tmp_path):
+    cfg = BuildConfig(dataroot=str(mini_world), version="v1.0-mini", out=str(tmp_path / "o"), raster="test",
+                      limit=16, anchors_k=4, workers=0, quiet=True)
+    first = build(cfg)
+    manifest = first.dataset_dir / "manifest.json"
+    inode, before = manifest.stat().st_ino, manifest.read_bytes()
+    again = build(cfg)  # same inputs: the complete dataset is reused as it is
+    assert again.dataset_dir == first.dataset_dir
+    assert manifest.stat().st_ino == inode and manifest.read_bytes() == before
+    assert json.loads(before)["dataset_id"] == first.dataset_dir.name
+
+
+def test_max_rule_failures_is_a_fraction(mini_world, tmp_path):
+    cfg = BuildConfig(dataroot=str(mini_world), version="v1.0-mini", out=str(tmp_path / "o"), workers=0,
+                      max_rule_failures=1.5)
+    with pytest.raises(BuildError, match="--max-rule-failures"):
+        build(cfg)
