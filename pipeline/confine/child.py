@@ -113,6 +113,9 @@ def main() -> None:  # noqa: C901 - one linear sequence, kept in one place on pu
 
     from pipeline.confine.wire import unpack_context, unpack_map
 
+    class WrongReturnType(TypeError):
+        """check(ctx) returned something other than a numpy bool array of shape [K]."""
+
     maps: dict = {}
     while True:
         try:
@@ -136,7 +139,7 @@ def main() -> None:  # noqa: C901 - one linear sequence, kept in one place on pu
                 if type(res) is not np.ndarray or res.dtype != np.bool_ or res.shape != (k_expected,):
                     desc = (f"{res.dtype}{list(res.shape)}" if type(res) is np.ndarray
                             else type(res).__name__)
-                    raise TypeError(f"check returned {desc}, expected a numpy bool array of shape [{k_expected}]")
+                    raise WrongReturnType(f"check returned {desc}, expected a numpy bool array of shape [{k_expected}]")
                 mask = res.astype(np.uint8)
             except BaseException as exc:  # noqa: BLE001 - one failed sample, reported
                 tb = traceback.extract_tb(exc.__traceback__)

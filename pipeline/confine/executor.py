@@ -75,6 +75,16 @@ _CHILD_ENV = {
 }
 
 
+def _child_env() -> dict[str, str]:
+    import pipeline
+
+    env = dict(_CHILD_ENV)
+    # Where this very `pipeline` package lives (an editable install, or a checkout on sys.path):
+    # the child imports the same trusted code, nothing from the caller's environment.
+    env["PYTHONPATH"] = os.path.dirname(os.path.dirname(os.path.realpath(pipeline.__file__)))
+    return env
+
+
 def _child_command() -> list[str]:
     # -s: no user site; -P: no cwd on sys.path; -B: no .pyc writes. The environment is ours.
     return [sys.executable, "-s", "-B", "-P", "-m", "pipeline.confine.child"]
@@ -108,7 +118,7 @@ class RuleProcess:
         self.proc = subprocess.Popen(
             _child_command(), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
             stderr=subprocess.DEVNULL, close_fds=True, start_new_session=True,
-            env=dict(_CHILD_ENV), cwd="/",
+            env=_child_env(), cwd="/",
         )
         os.set_blocking(self.proc.stdout.fileno(), False)
         os.set_blocking(self.proc.stdin.fileno(), False)

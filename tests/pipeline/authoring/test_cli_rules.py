@@ -123,7 +123,7 @@ def test_repair_rounds_feed_findings_back(workspace):
     assert [m["role"] for m in last[-6:]] == ["assistant", "user"] * 3
     assert "forbidden-import" in last[-5]["content"] and "import of 'os'" in last[-5]["content"]
     assert "no-code-block" in last[-3]["content"]
-    assert "returned shape (3,), expected (56,)" in last[-1]["content"]
+    assert "check returned bool[3], expected a numpy bool array of shape [56]" in last[-1]["content"]
     [c] = store(workspace).list()
     assert c.status == "pending" and len(c.attempts) == 4 and c.code == GOOD_RULE
     assert [bool(a["trial"].get("ok")) for a in c.attempts] == [False, False, False, True]
