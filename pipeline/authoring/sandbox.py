@@ -112,6 +112,8 @@ def run_in_sandbox(code: str | bytes, contexts: list, limits: SandboxLimits | No
     try:
         ex.start()
         result.isolation = ",".join(ex.layers["candidate"])
+        if "candidate" in ex.load_errors:
+            raise ex.load_errors["candidate"]
         if contexts:
             res = ex.run(list(contexts))["candidate"]
             for i in range(len(contexts)):

@@ -112,6 +112,12 @@ class RuleProcess:
 
     # -- lifecycle
     def start(self) -> None:
+        """Start this rule's process (raises ConfinementError / RuleLoadError)."""
+        err = start_all([self])[0]
+        if err is not None:
+            raise err
+
+    def _spawn(self) -> bytes:
         self.kill()
         self.sent_maps = set()
         self._buf = bytearray()
@@ -122,31 +128,34 @@ class RuleProcess:
         )
         os.set_blocking(self.proc.stdout.fileno(), False)
         os.set_blocking(self.proc.stdin.fileno(), False)
-        init = wire.frame_in(wire.INIT, {"rule_id": self.rule.id, "source": self.rule.source,
+        return wire.frame_in(wire.INIT, {"rule_id": self.rule.id, "source": self.rule.source,
                                          "limits": asdict(self.limits.process)})
-        got = _exchange([(self, init, _Want((wire.READY, wire.FATAL), wire.MAX_TEXT, self.limits.start_s))])[0]
+
+    def _ready(self, got) -> Exception | None:
         if isinstance(got, _Failed):
-            raise ConfinementError(f"rule process for {self.rule.id} did not start: {got.reason}")
+            return ConfinementError(f"rule process for {self.rule.id} did not start: {got.reason}")
         kind, payload = got[0]
         if kind != wire.READY:
-            text = wire.escape_text(payload.decode("utf-8", "replace"))
             self.kill()
-            raise ConfinementError(f"rule process for {self.rule.id}: {text}")
+            return ConfinementError(f"rule process for {self.rule.id}: "
+                                    f"{wire.escape_text(payload.decode('utf-8', 'replace'))}")
         self.layers = payload.decode("ascii", "replace").split("\n")
         missing = missing_layers(self.layers, started_as_root=os.geteuid() == 0)
         if missing:  # the child waits for GO before it reads the rule: nothing of it has run
             self.kill()
-            raise ConfinementError(
+            return ConfinementError(
                 f"rule process for {self.rule.id} lacks the confinement layer(s) {missing} "
                 f"(applied: {self.layers}); rule code is not run unconfined")
-        got = _exchange([(self, wire.frame_in(wire.GO, None),
-                          _Want((wire.LOADED, wire.FATAL), wire.MAX_TEXT, self.limits.start_s))])[0]
+        return None
+
+    def _loaded(self, got) -> Exception | None:
         if isinstance(got, _Failed):
-            raise RuleLoadError(self.rule.id, f"loading the rule module failed: {got.reason}")
+            return RuleLoadError(self.rule.id, f"loading the rule module failed: {got.reason}")
         kind, payload = got[0]
         if kind != wire.LOADED:
             self.kill()
-            raise RuleLoadError(self.rule.id, wire.escape_text(payload.decode("utf-8", "replace")))
+            return RuleLoadError(self.rule.id, wire.escape_text(payload.decode("utf-8", "replace")))
+        return None
 
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
@@ -166,13 +175,13 @@ class RuleProcess:
         self.proc = None
 
     # -- framing
-    def _take_frame(self, kinds: tuple[int, ...], cap: int) -> tuple[int, bytes] | None:
+    def _take_frame(self, kinds: tuple[int, ...], cap: int, seq: int | None = None) -> tuple[int, bytes] | None:
         buf = self._buf
         if len(buf) < wire.HEADER.size:
             return None
-        magic, kind, _seq, length = wire.HEADER.unpack_from(buf)
-        if magic != wire.MAGIC_OUT or kind not in kinds:
-            raise _Failed(f"protocol violation (unexpected frame {bytes(buf[:5])!r})")
+        magic, kind, fseq, length = wire.HEADER.unpack_from(buf)
+        if magic != wire.MAGIC_OUT or kind not in kinds or (seq is not None and fseq != seq):
+            raise _Failed(f"protocol violation (unexpected frame {wire.escape_text(repr(bytes(buf[:9])))})")
         if length > cap:
             raise _Failed(f"output limit: a {length}-byte frame (limit {cap})")
         if len(buf) < wire.HEADER.size + length:
@@ -192,6 +201,7 @@ class _Want:
     first_s: float
     next_s: float = 0.0
     count: int = 1
+    seq: int | None = None  # every frame must carry this sequence number
 
 
 def _exchange(items: Sequence[tuple[RuleProcess, bytes, _Want]]) -> list[list[tuple[int, bytes]] | _Failed]:
@@ -218,7 +228,7 @@ def _exchange(items: Sequence[tuple[RuleProcess, bytes, _Want]]) -> list[list[tu
     def take(i: int) -> None:
         rp, _, w = items[i]
         while out[i] is None:
-            got = rp._take_frame(w.kinds, w.cap)
+            got = rp._take_frame(w.kinds, w.cap, w.seq)
             if got is None:
                 return
             frames[i].append(got)
@@ -267,7 +277,7 @@ def _exchange(items: Sequence[tuple[RuleProcess, bytes, _Want]]) -> list[list[tu
                     if not chunk:
                         raise _Failed(f"the rule process ended ({_exit_reason(rp)})")
                     rp._buf += chunk
-                    if len(rp._buf) > w.cap + wire.HEADER.size and rp._take_frame(w.kinds, w.cap) is None:
+                    if len(rp._buf) > w.cap + wire.HEADER.size and rp._take_frame(w.kinds, w.cap, w.seq) is None:
                         raise _Failed(f"output limit: more than {w.cap} bytes")
                     take(i)
                 except (BlockingIOError, InterruptedError):
@@ -282,6 +292,22 @@ def _exchange(items: Sequence[tuple[RuleProcess, bytes, _Want]]) -> list[list[tu
         if isinstance(o, _Failed):
             items[i][0].kill()
     return out
+
+
+def start_all(procs: Sequence[RuleProcess]) -> list[Exception | None]:
+    """Start several rule processes at once (imports and lockdown run in parallel). Per
+    process: None, or the ConfinementError / RuleLoadError that stopped it. A rule whose module
+    fails or hangs at import affects only itself."""
+    errs: list[Exception | None] = [None] * len(procs)
+    items = [(p, p._spawn(), _Want((wire.READY, wire.FATAL), wire.MAX_TEXT, p.limits.start_s)) for p in procs]
+    for i, (p, got) in enumerate(zip(procs, _exchange(items), strict=True)):
+        errs[i] = p._ready(got)
+    live = [i for i, e in enumerate(errs) if e is None]
+    items = [(procs[i], wire.frame_in(wire.GO, None),
+              _Want((wire.LOADED, wire.FATAL), wire.MAX_TEXT, procs[i].limits.start_s)) for i in live]
+    for i, got in zip(live, _exchange(items), strict=True):
+        errs[i] = procs[i]._loaded(got)
+    return errs
 
 
 def _exit_reason(rp: RuleProcess) -> str:
@@ -309,8 +335,9 @@ class RuleExecutor:
         self.limits = limits or ExecLimits()
         self.procs = {r.id: RuleProcess(r, self.limits) for r in rules}
         self._maps: dict[int, tuple[str, bytes, object]] = {}
-        self._seq = 0
+        self._seq = int.from_bytes(os.urandom(4), "little") >> 1  # results must echo it
         self.started = False
+        self.load_errors: dict[str, RuleLoadError] = {}
 
     def __enter__(self) -> RuleExecutor:
         self.start()
@@ -324,13 +351,21 @@ class RuleExecutor:
         return {rid: p.layers for rid, p in self.procs.items()}
 
     def start(self) -> None:
-        """Start every rule process (raises ConfinementError / RuleLoadError)."""
+        """Start every rule process, in parallel. A missing confinement layer raises
+        ConfinementError (nothing runs on this machine); a rule whose module fails to load is
+        given up (``load_errors``; its samples fail with that reason) and the others run."""
         try:
-            for p in self.procs.values():
-                p.start()
+            errs = start_all(list(self.procs.values()))
         except BaseException:
             self.close()
             raise
+        for (rid, p), err in zip(self.procs.items(), errs, strict=True):
+            if isinstance(err, ConfinementError):
+                self.close()
+                raise err
+            if isinstance(err, RuleLoadError):
+                self.load_errors[rid] = err
+                p.given_up = str(err)
         self.started = True
 
     def close(self) -> None:
@@ -385,13 +420,14 @@ class RuleExecutor:
                         errors[rid][j] = wire.escape_text(p.given_up)
                     del todo[rid]
                     continue
-                self._seq += 1
+                self._seq = (self._seq + 1) & 0xFFFFFFFF
                 batch = wire.frame_in(wire.BATCH, {"seq": self._seq, "k": k, "packets": packets[first:]})
+                p._buf.clear()  # anything that arrived between batches was not asked for
                 extra = b"".join(fr for mkey, fr in dict(maps[first:]).items() if mkey not in p.sent_maps)
                 p.sent_maps.update(mkey for mkey, _ in maps[first:])
                 want = _Want((wire.RESULT,), wire.max_result_bytes(1, k),
                              first_s=self.limits.batch_base_s + self.limits.per_sample_s,
-                             next_s=self.limits.per_sample_s, count=n - first)
+                             next_s=self.limits.per_sample_s, count=n - first, seq=self._seq)
                 items.append((p, extra + batch, want))
                 order.append(rid)
             if not items:

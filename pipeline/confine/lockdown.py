@@ -6,10 +6,13 @@ so it binds code that is fully malicious (it does not rely on anything the rule 
 Python):
 
 ``pdeathsig``  the child is SIGKILLed when its parent dies (no orphans).
-``netns``      a new, empty network namespace (``unshare(CLONE_NEWNET)``; as non-root inside a
-               new user namespace): no interface but a down loopback.
+``netns``      new, empty network and IPC namespaces (``unshare(CLONE_NEWNET | CLONE_NEWIPC)``;
+               as non-root inside a new user namespace): no interface but a down loopback, no
+               SysV object of anyone else.
 ``privdrop``   started as root: supplementary groups cleared, real/effective/saved uid and gid set
-               to ``nobody`` (65534); all capabilities go with uid 0, so the limits below bind.
+               to a private uid (``UID_BASE + pid``: no other process shares it); all
+               capabilities go with uid 0, so the limits below bind; the parent-death signal is
+               set again (a credential change clears it).
 ``rlimits``    soft = hard, set after the privilege drop so they cannot be raised again: CPU
                seconds, address space, file size 0, no new processes/threads (``RLIMIT_NPROC``
                = 0 binds for a non-root uid), no core dumps, no locked memory, few descriptors.
@@ -22,8 +25,12 @@ Python):
                CLONE_THREAD, clone3 -> ENOSYS, execve), signals to any process (kill, tkill,
                tgkill, rt_sigqueueinfo, pidfd_*), ptrace and process_vm_*, namespace and mount
                calls, io_uring (which would bypass the filter), bpf, perf, userfaultfd, keyring,
-               module and reboot calls, TIOCSTI/TIOCLINUX terminal injection. Syscalls of a
-               foreign architecture (int 0x80) kill the process (libseccomp's default).
+               module and reboot calls, TIOCSTI/TIOCLINUX terminal injection, SysV/POSIX IPC,
+               signal-by-proxy (fcntl F_SETOWN/F_SETSIG/leases/dnotify, FIOSETOWN), prctl
+               options that undo a layer, scheduling/limit/priority calls on another pid,
+               readlink, xattrs, and every metadata or directory-entry change (chmod, utime,
+               rename, unlink, ...). Syscalls of a foreign architecture (x32, int 0x80) kill
+               the process (libseccomp's default).
 
 The parent (:mod:`pipeline.confine.executor`) checks the list of applied layers the child reports
 before the rule's code is loaded, and refuses to run rule code when a required layer is missing.
@@ -31,6 +38,7 @@ before the rule's code is loaded, and refuses to run rule code when a required l
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import errno
 import os
@@ -42,6 +50,7 @@ from dataclasses import dataclass
 NOBODY = 65534
 _CLONE_NEWUSER = 0x10000000
 _CLONE_NEWNET = 0x40000000
+_CLONE_NEWIPC = 0x08000000
 _CLONE_THREAD = 0x00010000
 _PR_SET_PDEATHSIG = 1
 _PR_SET_DUMPABLE = 4
@@ -72,7 +81,30 @@ _DENY_EPERM: tuple[str, ...] = (
     "swapon", "swapoff", "acct", "quotactl", "syslog", "personality", "mknod", "mknodat",
     "iopl", "ioperm", "modify_ldt", "vhangup", "settimeofday", "clock_settime", "adjtimex",
     "clock_adjtime", "sethostname", "setdomainname", "memfd_secret", "lookup_dcookie",
+    # SysV and POSIX IPC: memory outside RLIMIT_AS, storage that outlives the process, and a
+    # channel between rule processes (found by the project's low-level red team)
+    "shmget", "shmat", "shmdt", "shmctl", "msgget", "msgsnd", "msgrcv", "msgctl", "semget",
+    "semop", "semtimedop", "semctl", "mq_open", "mq_unlink", "mq_timedsend", "mq_timedreceive",
+    "mq_notify", "mq_getsetattr",
+    # metadata and links outside Landlock's reach: readlink targets, xattrs, modes, times
+    "readlink", "readlinkat", "getxattr", "lgetxattr", "listxattr", "llistxattr", "setxattr",
+    "lsetxattr", "fsetxattr", "removexattr", "lremovexattr", "fremovexattr", "chmod", "fchmod",
+    "fchmodat", "fchmodat2", "chown", "fchown", "lchown", "fchownat", "utime", "utimes",
+    "utimensat", "futimesat", "link", "linkat", "symlink", "symlinkat", "rename", "renameat",
+    "renameat2", "unlink", "unlinkat", "mkdir", "mkdirat", "rmdir", "truncate", "ftruncate",
+    "fallocate", "creat", "fanotify_init", "inotify_init", "inotify_init1",
 )
+
+# fcntl commands that make the kernel send signals to a chosen pid (SIGIO / lease / dnotify)
+_F_SETOWN, _F_SETSIG, _F_SETOWN_EX, _F_SETLEASE, _F_NOTIFY = 8, 10, 15, 1024, 1026
+_FIOSETOWN, _SIOCSPGRP = 0x8901, 0x8902
+# prctl options that would undo a layer or invite a tracer
+_PR_SET_PTRACER, _PR_SET_MM, _PR_SET_CHILD_SUBREAPER = 0x59616D61, 35, 36
+#: Syscalls that act on another process when their first argument (a pid / "who") is not 0.
+_SELF_ONLY = ("prlimit64", "sched_setaffinity", "sched_setscheduler", "sched_setparam",
+              "sched_setattr", "sched_getattr", "sched_getparam", "sched_getscheduler",
+              "sched_getaffinity", "getpriority", "setpriority", "ioprio_set", "ioprio_get",
+              "getpgid", "getsid", "capget", "capset")
 
 
 class LockdownError(RuntimeError):
@@ -112,15 +144,28 @@ def _unshare(flags: int) -> None:
 
 def _new_netns() -> None:
     try:
-        _unshare(_CLONE_NEWNET if os.geteuid() == 0 else _CLONE_NEWUSER | _CLONE_NEWNET)
+        _unshare(_CLONE_NEWNET | _CLONE_NEWIPC if os.geteuid() == 0
+                 else _CLONE_NEWUSER | _CLONE_NEWNET | _CLONE_NEWIPC)
     except OSError as exc:
         raise LockdownError(f"netns: unshare failed ({exc.strerror})") from exc
 
 
+#: Rule processes started by root run as uid/gid ``UID_BASE + their pid``: a uid of their own
+#: that no other process on the host has (not ``nobody``, which other services and the other
+#: rule processes share), so the kernel's permission checks keep every signal, prlimit,
+#: ptrace or /proc access away from every other process.
+UID_BASE = 1_000_000
+
+
+def private_uid() -> int:
+    return UID_BASE + os.getpid()
+
+
 def _drop_privileges() -> None:
+    uid = private_uid()
     os.setgroups([])
-    os.setresgid(NOBODY, NOBODY, NOBODY)
-    os.setresuid(NOBODY, NOBODY, NOBODY)
+    os.setresgid(uid, uid, uid)
+    os.setresuid(uid, uid, uid)
     if os.geteuid() == 0 or os.getuid() == 0 or os.getegid() == 0:
         raise LockdownError("privdrop: still root after setresuid")
 
@@ -184,8 +229,15 @@ def _seccomp() -> None:
             continue
     f.add_rule(sc.ERRNO(errno.ENOSYS), "clone3")  # glibc falls back to clone(), filtered below
     f.add_rule(eperm, "clone", sc.Arg(0, sc.MASKED_EQ, _CLONE_THREAD, 0))
-    f.add_rule(eperm, "ioctl", sc.Arg(1, sc.EQ, _TIOCSTI))
-    f.add_rule(eperm, "ioctl", sc.Arg(1, sc.EQ, _TIOCLINUX))
+    for cmd in (_TIOCSTI, _TIOCLINUX, _FIOSETOWN, _SIOCSPGRP):
+        f.add_rule(eperm, "ioctl", sc.Arg(1, sc.EQ, cmd))
+    for cmd in (_F_SETOWN, _F_SETSIG, _F_SETOWN_EX, _F_SETLEASE, _F_NOTIFY):
+        f.add_rule(eperm, "fcntl", sc.Arg(1, sc.EQ, cmd))
+    for opt in (_PR_SET_PDEATHSIG, _PR_SET_DUMPABLE, _PR_SET_PTRACER, _PR_SET_MM, _PR_SET_CHILD_SUBREAPER):
+        f.add_rule(eperm, "prctl", sc.Arg(0, sc.EQ, opt))
+    for name in _SELF_ONLY:  # on itself (pid 0) only; another pid is refused
+        with contextlib.suppress(OSError, RuntimeError, ValueError):
+            f.add_rule(eperm, name, sc.Arg(0, sc.NE, 0))
     f.load()
 
 
@@ -220,6 +272,7 @@ def lock_down(limits: Limits) -> list[str]:
         except (OSError, LockdownError) as exc:
             raise LockdownError(f"privdrop: {exc}") from exc
         applied.append("privdrop")
+        set_pdeathsig()  # the kernel clears the parent-death signal on a credential change
     try:
         _set_rlimits(limits)
     except (OSError, ValueError) as exc:

@@ -120,6 +120,18 @@ def test_a_hung_sample_times_out_and_the_rest_of_the_batch_still_runs():
     assert took < 15
 
 
+def test_a_rule_that_fails_to_load_does_not_stop_the_others():
+    hang = RuleSource("hang_at_import", b"while True:\n    pass\n")
+    syntax = RuleSource("syntax", b"def check(ctx) return 1\n")
+    limits = ExecLimits(start_s=3.0, batch_base_s=2.0, per_sample_s=2.0)
+    with RuleExecutor([hang, syntax, RuleSource("good", GOOD_RULE.encode())], limits) as ex:
+        assert set(ex.load_errors) == {"hang_at_import", "syntax"}
+        res = ex.run([tiny_context()])
+    assert res["good"].ok.all() and res["good"].masks[0].tolist() == EXPECTED.tolist()
+    assert not res["syntax"].ok[0] and "SyntaxError" in res["syntax"].errors[0]
+    assert not res["hang_at_import"].ok[0]
+
+
 def test_a_rule_that_keeps_failing_is_given_up():
     body = "import os\ndef check(ctx):\n    os._exit(7)\n"
     with RuleExecutor([rule("dies", body)], ExecLimits(start_s=30.0, max_failures=2)) as ex:
@@ -142,7 +154,8 @@ def test_forged_and_oversized_frames_are_refused():
     """
     with RuleExecutor([rule("forge", forged)], FAST) as ex:
         res = ex.run([tiny_context()])["forge"]
-    assert not res.ok[0] and "output limit" in res.errors[0]
+    # refused either way: the sequence number is not the batch's, or the length is over the limit
+    assert not res.ok[0] and ("protocol violation" in res.errors[0] or "output limit" in res.errors[0])
 
 
 def test_parse_result_validates_every_byte():
