@@ -38,7 +38,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,16 +74,16 @@ def _sha256_file(path: Path) -> str:
 
 
 def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Temp file + fsync + rename (model.runtime.atomic_write): a failed write is one
+    :class:`model.runtime.WriteError` line and leaves no partial file."""
+    from model.runtime import atomic_write
+
+    atomic_write(path, write)
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
 
 
 def _gp(model: nn.Module):
@@ -184,16 +183,17 @@ class Prior:
         try:
             header = json.loads(hp.read_text())
         except json.JSONDecodeError as e:
-            raise PriorError(f"{hp} is not valid JSON ({e}); re-run the prior stage") from None
+            raise PriorError(f"{hp} is not valid JSON ({e}); delete {d} and re-run the prior stage") from None
         if header.get("format_version") != PRIOR_FORMAT_VERSION:
             raise PriorError(f"{hp}: prior format {header.get('format_version')} != supported {PRIOR_FORMAT_VERSION}; "
                              "re-run the prior stage with this version")
         digest = _sha256_file(tp)
         if digest != header.get("tensors_sha256"):
             raise PriorError(f"{tp} does not match its header (sha256 {digest[:12]} != {str(header.get('tensors_sha256'))[:12]}): "
-                             "the file is corrupt or was replaced; re-run the prior stage")
+                             f"the file is corrupt or was replaced; delete {d} and re-run the prior stage")
         if config_hash(header["config"]) != header.get("config_hash"):
-            raise PriorError(f"{hp}: config hash does not match its config (edited by hand?); re-run the prior stage")
+            raise PriorError(f"{hp}: config hash does not match its config (edited by hand?); delete {d} and re-run "
+                             "the prior stage")
         if expected_config_hash is not None and header["config_hash"] != expected_config_hash:
             raise PriorError(f"prior at {d} was made with config {header['config_hash'][:12]}, expected "
                              f"{expected_config_hash[:12]}: use the matching prior or re-run the prior stage")
@@ -202,7 +202,15 @@ class Prior:
             if have != want:
                 raise PriorError(f"prior at {d} was trained on data {key}={str(have)[:12]}, expected {want[:12]}: "
                                  "re-run the prior stage on this dataset")
-        t = torch.load(tp, map_location="cpu", weights_only=True)
+        try:
+            t = torch.load(tp, map_location="cpu", weights_only=True)
+            missing = [k for k in ("beta", "precision", "rff_weight", "rff_bias", "feature_extractor", "head_state")
+                       if k not in t]
+        except Exception as e:  # noqa: BLE001 - any unreadable tensor file is the same problem
+            raise PriorError(f"{tp} cannot be loaded ({type(e).__name__}: {_first_line(e)}); delete {d} and re-run "
+                             "the prior stage") from None
+        if missing:
+            raise PriorError(f"{tp} lacks the tensors {missing}; delete {d} and re-run the prior stage")
         return cls(
             beta=t["beta"], precision=t["precision"], rff_weight=t["rff_weight"], rff_bias=t["rff_bias"],
             feature_extractor=t["feature_extractor"], head_state=t["head_state"], config=header["config"],

@@ -11,12 +11,15 @@ with world size 1.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import platform
 import random
+import shutil
 import sys
 import tempfile
+from collections.abc import Callable
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -28,7 +31,9 @@ import torch.distributed as dist
 
 __all__ = [
     "DistInfo",
+    "WriteError",
     "atomic_save",
+    "atomic_write",
     "atomic_write_json",
     "atomic_write_text",
     "capture_rng",
@@ -37,6 +42,7 @@ __all__ = [
     "resolve_device",
     "restore_rng",
     "seed_everything",
+    "write_error",
 ]
 
 
@@ -107,6 +113,43 @@ def restore_rng(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
+class WriteError(RuntimeError):
+    """An output file could not be written (disk full, read-only, permissions, a file where a
+    folder should be); the message is one line: the file, the reason, the fix. The file it would
+    have replaced is untouched and no temporary file is left behind."""
+
+
+def _reason(path: Path, e: BaseException) -> str:
+    if isinstance(e, OSError):
+        why = e.strerror or str(e)
+        if e.errno == errno.ENOSPC:
+            why = "no space left on device"
+        elif e.errno == errno.EROFS:
+            why = "read-only file system"
+        elif e.errno in (errno.EACCES, errno.EPERM):
+            why = "permission denied"
+        elif e.errno in (errno.ENOTDIR, errno.EEXIST):
+            blocker = next((q for q in path.parents if q.exists() and not q.is_dir()), None)
+            if blocker is not None:
+                why = f"{blocker} is a file, not a folder"
+    else:  # torch: "[enforce fail at ...] ...\nPytorchStreamWriter failed writing file ...: file write failed"
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        why = next((ln for ln in lines if "write" in ln.lower()), lines[0] if lines else type(e).__name__)
+    try:
+        free = shutil.disk_usage(next(p for p in (path.parent, *path.parents) if p.exists())).free
+        if free < 64 << 20 and "space" not in why:
+            why += f"; the disk has {free / 2**20:.1f} MiB free"
+    except (OSError, StopIteration):
+        pass
+    return why
+
+
+def write_error(path: Path, e: BaseException) -> WriteError:
+    return WriteError(
+        f"could not write {path} ({_reason(path, e)}): free some space or fix the permissions, or choose "
+        f"another --out; the file it replaces (if any) is intact, so re-run the same command with --resume")
+
+
 def _tmp_beside(path: Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -114,25 +157,54 @@ def _tmp_beside(path: Path) -> Path:
     return Path(tmp)
 
 
-def atomic_save(obj: Any, path: Path) -> None:
-    """torch.save to a temp file in the same folder, then rename (a kill leaves the old file)."""
-    tmp = _tmp_beside(path)
+def _fsync_dir(directory: Path) -> None:
     try:
-        torch.save(obj, tmp)
-        os.replace(tmp, path)
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
     finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+        os.close(fd)
+
+
+def atomic_write(path: Path, write: Callable[[Any], None]) -> None:
+    """Write through ``write(file)`` to a temp file beside ``path``, fsync, rename: a reader sees
+    the old file or the complete new one, never a part (a kill, a full disk, Ctrl-C). Failures to
+    write become :class:`WriteError`; the temp file is removed either way."""
+    path = Path(path)
+    tmp: Path | None = None
+    try:
+        tmp = _tmp_beside(path)
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        tmp = None
+        _fsync_dir(path.parent)
+    except OSError as e:
+        raise write_error(path, e) from None
+    except RuntimeError as e:  # torch.save reports a failed write as RuntimeError
+        if "write" in str(e).lower():
+            raise write_error(path, e) from None
+        raise
+    finally:
+        if tmp is not None:
+            with contextlib.suppress(OSError):
+                tmp.unlink()
+
+
+def atomic_save(obj: Any, path: Path) -> None:
+    """torch.save to a temp file in the same folder, fsync, then rename (a kill leaves the old file)."""
+    atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def atomic_write_text(path: Path, text: str) -> None:
-    tmp = _tmp_beside(path)
-    try:
-        tmp.write_text(text)
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
+    data = text.encode()
+    atomic_write(path, lambda f: f.write(data))
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:

@@ -1,7 +1,9 @@
 """Two-stage training of the anchor classifiers (paper Sec. III-C/D, implementation appendix).
 
 Stage 1 (rule prior): the network learns which anchors comply with the traffic rules, a
-multi-label task with independent sigmoid BCE per anchor (`model.losses.rule_bce`).
+multi-label task with independent sigmoid BCE per anchor (`model.losses.rule_bce`). A sample
+without a label for some rule of the task (that rule raised during labelling) is masked out of
+the loss and of the validation BCE, never taken as compliant (`Task.labelled`).
 - unified: one task whose label is the per-anchor AND of all rules of `stage1.rule_sets`;
 - chained: one task per rule set, in order; task t starts from task t-1's weights and is
   regularised by its posterior (`PriorPenalty`, N = training-set size), and its GP precision
@@ -16,8 +18,11 @@ The network is initialised from the prior by default (`stage2.init_from_prior`; 
 starts from random weights, `--from-scratch`).
 
 Every stage run directory holds: `last.pt` (model, optimizer, RNG states, history; written
-atomically each epoch), `best.pt` (min validation monitor), `metrics.json` / `metrics.csv`
-(one row per epoch) and `done.json` when finished. `resume=True` continues from `last.pt`
+atomically each epoch: temp file, fsync, rename), `best.pt` (min validation monitor),
+`metrics.json` / `metrics.csv` (one row per epoch) and `done.json` when finished. Faults are one
+line: a corrupt checkpoint on resume (`load_checkpoint`: the file and "delete it"), a failed
+write (`model.runtime.WriteError`: the previous file is intact), Ctrl-C (`TrainingInterrupted`:
+what was kept, resume with --resume); numeric settings are range-checked first (`check_ranges`). `resume=True` continues from `last.pt`
 with bit-identical results on CPU: the sampler order is a function of (seed, epoch) and the
 torch/numpy/python RNG states, the optimizer state and the spectral-norm power-iteration vectors
 (non-persistent buffers of `model.spectral_norm`, saved here as `sn`) are restored.
@@ -33,10 +38,12 @@ processes (tests/model/train/test_ddp.py).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import math
+import os
 import time
 from collections.abc import Callable
 from contextlib import nullcontext
@@ -50,7 +57,7 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 
 from model.api import Batch, ModelOutput
-from model.config import Config, StageConfig, config_hash, dump_toml
+from model.config import Config, ConfigError, StageConfig, config_hash, dump_toml
 from model.runtime import (
     DistInfo,
     atomic_save,
@@ -68,6 +75,10 @@ __all__ = [
     "FitResult",
     "StopTraining",
     "TrainingError",
+    "TrainingInterrupted",
+    "check_out_dir",
+    "check_ranges",
+    "load_checkpoint",
     "run_full",
     "run_stage1",
     "run_stage2",
@@ -80,6 +91,152 @@ class TrainingError(RuntimeError):
 
 class StopTraining(Exception):
     """Raised when the `stop_at` hook says so (tests simulate a kill with it)."""
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C during training; the message says what was kept and how to resume."""
+
+
+# ----------------------------------------------------------------------------- input checks
+
+def _bad(key: str, want: str, value: Any) -> ConfigError:
+    return ConfigError(f"{key} must be {want}, got {value!r}: fix the preset or the --set {key}=... override")
+
+
+#: (section, key) -> (test, what it must be). Integers are checked as ints, floats must be finite.
+_RANGES: dict[tuple[str, str], tuple[Callable[[Any], bool], str]] = {
+    ("run", "seed"): (lambda v: v >= 0, ">= 0"),
+    ("run", "threads"): (lambda v: v >= 0, ">= 0 (0 = torch's default)"),
+    ("data", "fraction"): (lambda v: 0.0 < v <= 1.0, "in (0, 1]"),
+    ("data", "batch_size"): (lambda v: v >= 1, ">= 1"),
+    ("data", "eval_batch_size"): (lambda v: v >= 1, ">= 1"),
+    ("data", "num_workers"): (lambda v: v >= 0, ">= 0"),
+    ("data", "raster_px"): (lambda v: v >= 0, ">= 0 (0 = accept the artifacts' size)"),
+    ("model", "hidden_dim"): (lambda v: v >= 1, ">= 1"),
+    ("model", "rff_dim"): (lambda v: v >= 1, ">= 1"),
+    ("model", "num_factors"): (lambda v: v >= 1, ">= 1"),
+    ("model", "spec_norm_bound"): (lambda v: v > 0, "> 0"),
+    ("model", "train_mc_samples"): (lambda v: v >= 1, ">= 1"),
+    ("model", "test_mc_samples"): (lambda v: v >= 1, ">= 1"),
+    ("model", "w_sngp"): (lambda v: v >= 0, ">= 0"),
+    ("model", "w_het"): (lambda v: v >= 0, ">= 0"),
+    ("model", "gp_ridge"): (lambda v: v > 0, "> 0"),
+    ("model", "gp_amplitude"): (lambda v: v > 0, "> 0"),
+    ("eval", "n_qualitative"): (lambda v: v >= 0, ">= 0"),
+    ("eval", "top_anchors"): (lambda v: v >= 1, ">= 1"),
+}
+_STAGE_RANGES: dict[str, tuple[Callable[[Any], bool], str]] = {
+    "epochs": (lambda v: v >= 1, ">= 1"),
+    "lr": (lambda v: v > 0, "> 0"),
+    "momentum": (lambda v: 0 <= v < 1, "in [0, 1)"),
+    "batch_size": (lambda v: v >= 0, ">= 0 (0 = data.batch_size)"),
+    "patience": (lambda v: v >= 1, ">= 1"),
+    "temperature": (lambda v: v > 0, "> 0"),
+    "lambda_gp": (lambda v: v >= 0, ">= 0"),
+    "lambda_nn": (lambda v: v >= 0, ">= 0"),
+    "gamma_gp": (lambda v: v > 0, "> 0"),
+}
+
+
+def check_ranges(cfg: Config) -> Config:
+    """Every numeric setting in its valid range (negative epochs, batch size 0, lr <= 0, NaN...):
+    a :class:`model.config.ConfigError` naming the key, the range and the fix."""
+    checks = [((sec, key), test, want) for (sec, key), (test, want) in _RANGES.items()]
+    for stage in ("stage1", "stage2"):
+        for key, (test, want) in _STAGE_RANGES.items():
+            if stage == "stage2" and key == "lr":  # 0 = pick from stage2.lr_by_fraction
+                test, want = (lambda v: v >= 0), ">= 0 (0 = from stage2.lr_by_fraction)"
+            checks.append(((stage, key), test, want))
+    for (sec, key), test, want in checks:
+        obj = getattr(cfg, sec)
+        if not hasattr(obj, key):
+            continue
+        v = getattr(obj, key)
+        if isinstance(v, float) and not math.isfinite(v) or not test(v):
+            raise _bad(f"{sec}.{key}", want, v)
+    for frac, lr in cfg.stage2.lr_by_fraction.items():
+        try:
+            ok = 0.0 < float(frac) <= 1.0
+        except ValueError:
+            ok = False
+        if not ok:
+            raise _bad("stage2.lr_by_fraction", "keyed by fractions in (0, 1]", frac)
+        if not (math.isfinite(lr) and lr > 0):
+            raise _bad(f"stage2.lr_by_fraction.{frac}", "> 0", lr)
+    return cfg
+
+
+def check_out_dir(path: Path) -> None:
+    """--out must be (or become) a writable folder: one line naming the problem otherwise."""
+    import errno
+    import tempfile
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise TrainingError(f"--out {path} exists and is not a folder: pass a folder path (it is created if missing)")
+    blocker = next((q for q in path.parents if q.exists() and not q.is_dir()), None)
+    if blocker is not None:
+        raise TrainingError(f"--out {path}: {blocker} is a file, not a folder: pass a folder path")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-probe.", dir=path)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as e:
+        why = {errno.EROFS: "read-only file system", errno.EACCES: "permission denied", errno.EPERM: "permission denied",
+               errno.ENOSPC: "no space left on device"}.get(e.errno or 0, e.strerror or str(e))
+        raise TrainingError(f"--out {path} is not writable ({why}): choose a writable folder") from None
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
+def _stage_fix(run_dir: Path) -> str:
+    return (f"delete {run_dir} to retrain that stage from scratch (the other stages are kept), or start fresh "
+            "with a new --out or without --resume")
+
+
+def load_checkpoint(path: Path, device: torch.device | str, keys: tuple[str, ...] = ("model", "sn")) -> dict[str, Any]:
+    """torch.load a checkpoint of this trainer; a missing, corrupt or truncated file (or one of
+    another format) is one :class:`TrainingError` line: the file, the problem and the fix."""
+    run_dir = path.parent
+    if not path.is_file():
+        raise TrainingError(f"{path} is missing although the stage is recorded as started; {_stage_fix(run_dir)}")
+    try:
+        ck = torch.load(path, map_location=device, weights_only=False)
+    except Exception as e:  # noqa: BLE001 - zip, pickle, EOF, IO: all mean an unusable file
+        raise TrainingError(f"{path} is corrupt or truncated ({type(e).__name__}: {_first_line(e)}); "
+                            f"{_stage_fix(run_dir)}") from None
+    missing = [k for k in keys if not isinstance(ck, dict) or k not in ck]
+    if missing:
+        raise TrainingError(f"{path} is not a checkpoint of this trainer (it lacks {missing}); {_stage_fix(run_dir)}")
+    return ck
+
+
+def _load_weights(model: nn.Module, ck: dict[str, Any], path: Path) -> None:
+    try:
+        unwrap(model).load_state_dict(ck["model"])
+        load_sn_state(model, ck["sn"])
+    except (RuntimeError, KeyError, ValueError, TypeError) as e:
+        raise TrainingError(f"{path} holds weights that do not fit this model ({_first_line(e)}); "
+                            f"{_stage_fix(path.parent)}") from None
+
+
+def _read_json(path: Path, run_dir: Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise TrainingError(f"{path} cannot be read ({type(e).__name__}: {_first_line(e)}); "
+                            f"{_stage_fix(run_dir)}") from None
+
+
+def _remove_stale_temps(run_dir: Path) -> None:
+    """Temp files of writes that a kill -9 interrupted (`.<name>.<rand>.tmp`): never complete."""
+    for tmp in run_dir.glob(".*.tmp"):
+        with contextlib.suppress(OSError):
+            tmp.unlink()
 
 
 # ----------------------------------------------------------------------------- context
@@ -118,8 +275,9 @@ class Context:
 # ----------------------------------------------------------------------------- data
 
 def open_artifacts(cfg: Config):
-    """Validate the artifact dir (manifest, schema version, raster size) and return its manifest."""
-    from model.data import read_manifest  # checks presence, JSON and the schema version
+    """Validate the artifact dir (manifest, schema version, the whole contract of ARTIFACTS.md via
+    `model.data.validate`, raster size vs the preset) and return its manifest."""
+    from model.data import read_manifest, validate_artifacts  # presence, JSON, schema version
 
     root = Path(cfg.data.artifacts)
     if not cfg.data.artifacts or not root.is_dir():
@@ -128,6 +286,7 @@ def open_artifacts(cfg: Config):
             "`shift-label build` and pass it with --artifacts"
         )
     manifest = read_manifest(root)
+    validate_artifacts(root, manifest)  # before anything is written: one line naming the file and the fix
     size = int(manifest.get("raster", {}).get("size_px", 0))
     if cfg.data.raster_px and size and size != cfg.data.raster_px:
         raise TrainingError(
@@ -254,12 +413,23 @@ class Task:
             return batch.rule_labels.all(1).float()  # [B, K] AND over the task's rules
         return batch.gt_class
 
-    def data_loss(self, out: ModelOutput, batch: Batch) -> torch.Tensor:
+    def labelled(self, batch: Batch) -> torch.Tensor:
+        """[B] bool: the sample has a label for every rule of the task (stage 1), so its AND
+        label is known. A missing label is missing, not compliant: such samples are masked out
+        of the stage-1 loss and of the validation BCE (a partial AND would only keep the
+        anchors some other rule forbids, a biased label)."""
+        if self.kind != "multilabel" or batch.rule_mask is None:
+            return torch.ones(len(batch), dtype=torch.bool, device=batch.gt_class.device)
+        return batch.rule_mask.all(1)
+
+    def data_loss(self, out: ModelOutput, batch: Batch, reduction: str = "mean") -> torch.Tensor:
+        """Stage 1: the Bernoulli NLL averaged over the labelled samples only (0 for a batch
+        without any); stage 2: the anchor NLL."""
         from model.losses import anchor_nll, rule_bce
 
         if self.kind == "multilabel":
-            return rule_bce(out, self.target(batch))
-        return anchor_nll(out, batch.gt_class)
+            return rule_bce(out, self.target(batch), mask=self.labelled(batch), reduction=reduction)
+        return anchor_nll(out, batch.gt_class, reduction=reduction)
 
 
 def evaluate_task(ctx: Context, model: nn.Module, task: Task, loader: DataLoader,
@@ -279,12 +449,12 @@ def evaluate_task(ctx: Context, model: nn.Module, task: Task, loader: DataLoader
             if suite is not None:
                 suite.update(out.probs, batch.future, batch.gt_class,
                              epistemic=out.epistemic, aleatoric=out.aleatoric)
-            else:
-                bce_sum += float(task.data_loss(out, batch)) * len(batch)
-                n += len(batch)
+            else:  # masked: only samples labelled for every rule of the task count
+                bce_sum += float(task.data_loss(out, batch, reduction="sum"))
+                n += int(task.labelled(batch).sum())
     if suite is not None:
         return suite.compute()
-    return {"rule_bce": bce_sum / max(n, 1)}
+    return {"rule_bce": bce_sum / n if n else math.nan, "n_labelled": float(n)}
 
 
 def _float_output(out: ModelOutput) -> ModelOutput:
@@ -331,14 +501,20 @@ def fit(ctx: Context, model: nn.Module, task: Task, stage: StageConfig, batch_si
     end, so the returned model is the selected one.
     """
     run_dir.mkdir(parents=True, exist_ok=True)
+    if ctx.dist.is_main:
+        _remove_stale_temps(run_dir)
     done = run_dir / "done.json"
     if resume and done.exists():  # finished earlier: load the selected model and return
-        best = torch.load(run_dir / "best.pt", map_location=ctx.device, weights_only=False)
-        unwrap(model).load_state_dict(best["model"])
-        load_sn_state(model, best["sn"])
-        info = json.loads(done.read_text())
-        hist = json.loads((run_dir / "metrics.json").read_text())["epochs"]
-        return FitResult(run_dir, info["best_epoch"], info["best_value"], hist, info["epochs"])
+        info = _read_json(done, run_dir)
+        metrics = _read_json(run_dir / "metrics.json", run_dir)
+        try:
+            hist = metrics["epochs"]
+            result = FitResult(run_dir, info["best_epoch"], info["best_value"], hist, info["epochs"])
+        except (KeyError, TypeError) as e:
+            raise TrainingError(f"{done} or {run_dir / 'metrics.json'} lacks {e}; {_stage_fix(run_dir)}") from None
+        best_path = run_dir / "best.pt"
+        _load_weights(model, load_checkpoint(best_path, ctx.device), best_path)
+        return result
 
     model.to(ctx.device)
     opt = torch.optim.SGD(unwrap(model).parameters(), lr=stage.lr, momentum=stage.momentum)
@@ -353,11 +529,15 @@ def fit(ctx: Context, model: nn.Module, task: Task, stage: StageConfig, batch_si
     last = run_dir / "last.pt"
     resumed_from = 0
     if resume and last.exists():
-        ck = torch.load(last, map_location=ctx.device, weights_only=False)
-        unwrap(model).load_state_dict(ck["model"])
-        load_sn_state(model, ck["sn"])
-        opt.load_state_dict(ck["optimizer"])
-        restore_rng(ck["rng"])
+        ck = load_checkpoint(last, ctx.device, ("model", "sn", "optimizer", "rng", "epoch", "history",
+                                                "best_value", "best_epoch", "bad"))
+        _load_weights(model, ck, last)
+        try:
+            opt.load_state_dict(ck["optimizer"])
+            restore_rng(ck["rng"])
+        except (RuntimeError, KeyError, ValueError, TypeError) as e:
+            raise TrainingError(f"{last} holds an optimizer/RNG state that does not fit ({_first_line(e)}); "
+                                f"{_stage_fix(run_dir)}") from None
         history, best_value, best_epoch, bad = ck["history"], ck["best_value"], ck["best_epoch"], ck["bad"]
         start_epoch = resumed_from = ck["epoch"] + 1
 
@@ -367,69 +547,83 @@ def fit(ctx: Context, model: nn.Module, task: Task, stage: StageConfig, batch_si
             model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
     scaler = torch.amp.GradScaler(enabled=ctx.amp_dtype == torch.float16)
 
-    for epoch in range(start_epoch, stage.epochs):
-        if bad >= stage.patience:
-            break
-        t0 = time.perf_counter()
-        sampler.set_epoch(epoch)
-        ddp_model.train()
-        p_start = None
-        if gp is not None:  # fresh precision each epoch (the last epoch's is the posterior)
-            gp.reset_precision()
-            p_start = gp.precision.detach().clone()
-        loss_sum, data_sum, n_seen = 0.0, 0.0, 0
-        with _progress(ctx, len(loader), f"{label or task.name} ep {epoch + 1}/{stage.epochs}") as bar:
-            for batch in loader:
-                batch = batch.to(ctx.device, non_blocking=True)
-                with ctx.autocast():
-                    out = ddp_model(batch, task=task.kind)
-                    data = task.data_loss(_float_output(out), batch)
-                    loss = data + (penalty(unwrap(model)) if penalty is not None else 0.0)
-                opt.zero_grad(set_to_none=True)
-                scaler.scale(loss).backward()
-                scaler.step(opt)
-                scaler.update()
-                b = len(batch)
-                loss_sum += float(loss.detach()) * b
-                data_sum += float(data.detach()) * b
-                n_seen += b
-                bar(loss=loss_sum / n_seen)
-        _sync_precision(ctx, model, p_start)
-        row: dict[str, Any] = {"epoch": epoch, "train_loss": loss_sum / max(n_seen, 1),
-                               "train_data_loss": data_sum / max(n_seen, 1), "lr": stage.lr}
-        if ctx.dist.is_main:
-            val = evaluate_task(ctx, model, task, vloader, anchors)
-            row.update({f"val_{k}": v for k, v in val.items()})
-            row["time_s"] = time.perf_counter() - t0
-            value = val[task.monitor]
-            if value < best_value:  # NaN never improves
-                best_value, best_epoch, bad = value, epoch, 0
+    kept = start_epoch  # epochs whose state last.pt holds
+    try:
+        for epoch in range(start_epoch, stage.epochs):
+            if bad >= stage.patience:
+                break
+            t0 = time.perf_counter()
+            sampler.set_epoch(epoch)
+            ddp_model.train()
+            p_start = None
+            if gp is not None:  # fresh precision each epoch (the last epoch's is the posterior)
+                gp.reset_precision()
+                p_start = gp.precision.detach().clone()
+            loss_sum, data_sum, n_seen, n_labelled = 0.0, 0.0, 0, 0
+            with _progress(ctx, len(loader), f"{label or task.name} ep {epoch + 1}/{stage.epochs}") as bar:
+                for batch in loader:
+                    batch = batch.to(ctx.device, non_blocking=True)
+                    with ctx.autocast():
+                        out = ddp_model(batch, task=task.kind)
+                        data = task.data_loss(_float_output(out), batch)
+                        loss = data + (penalty(unwrap(model)) if penalty is not None else 0.0)
+                    opt.zero_grad(set_to_none=True)
+                    scaler.scale(loss).backward()
+                    scaler.step(opt)
+                    scaler.update()
+                    b = len(batch)
+                    n_lab = int(task.labelled(batch).sum()) if task.kind == "multilabel" else b
+                    loss_sum += float(loss.detach()) * b
+                    data_sum += float(data.detach()) * n_lab
+                    n_seen += b
+                    n_labelled += n_lab
+                    bar(loss=loss_sum / n_seen)
+            _sync_precision(ctx, model, p_start)
+            row: dict[str, Any] = {"epoch": epoch, "train_loss": loss_sum / max(n_seen, 1),
+                                   "train_data_loss": data_sum / max(n_labelled, 1), "lr": stage.lr}
+            if ctx.dist.is_main:
+                val = evaluate_task(ctx, model, task, vloader, anchors)
+                row.update({f"val_{k}": v for k, v in val.items()})
+                row["time_s"] = time.perf_counter() - t0
+                value = val[task.monitor]
+                if value < best_value:  # NaN never improves
+                    best_value, best_epoch, bad = value, epoch, 0
+                    atomic_save({"model": unwrap(model).state_dict(), "sn": sn_state(model),
+                                 "epoch": epoch, "value": value}, run_dir / "best.pt")
+                else:
+                    bad += 1
+                history.append(row)
                 atomic_save({"model": unwrap(model).state_dict(), "sn": sn_state(model),
-                             "epoch": epoch, "value": value}, run_dir / "best.pt")
-            else:
-                bad += 1
-            history.append(row)
-            atomic_save({"model": unwrap(model).state_dict(), "sn": sn_state(model),
-                         "optimizer": opt.state_dict(),
-                         "rng": capture_rng(), "epoch": epoch, "history": history,
-                         "best_value": best_value, "best_epoch": best_epoch, "bad": bad}, last)
-            _write_history(run_dir, history)
-            if ctx.progress:
-                _print_epoch(label or task.name, row, task.monitor)
-        bad, best_epoch, best_value = _broadcast(ctx, bad, best_epoch, best_value)
-        if stop_at is not None and stop_at(run_dir, epoch):
-            raise StopTraining(f"stopped after epoch {epoch} of {run_dir}")
+                             "optimizer": opt.state_dict(),
+                             "rng": capture_rng(), "epoch": epoch, "history": history,
+                             "best_value": best_value, "best_epoch": best_epoch, "bad": bad}, last)
+                kept = epoch + 1
+                _write_history(run_dir, history)
+                if ctx.progress:
+                    _print_epoch(label or task.name, row, task.monitor)
+            bad, best_epoch, best_value = _broadcast(ctx, bad, best_epoch, best_value)
+            if stop_at is not None and stop_at(run_dir, epoch):
+                raise StopTraining(f"stopped after epoch {epoch} of {run_dir}")
+    except KeyboardInterrupt:
+        raise TrainingInterrupted(_interrupted(label or task.name, last, kept, stage.epochs, run_dir)) from None
 
     if best_epoch < 0:
         raise TrainingError(f"{task.name}: no epoch produced a finite validation {task.monitor}")
-    best = torch.load(run_dir / "best.pt", map_location=ctx.device, weights_only=False)
-    unwrap(model).load_state_dict(best["model"])
-    load_sn_state(model, best["sn"])
+    best_path = run_dir / "best.pt"
+    _load_weights(model, load_checkpoint(best_path, ctx.device), best_path)
     if ctx.dist.is_main:
         atomic_write_json(done, {"best_epoch": best_epoch, "best_value": best_value,
                                  "epochs": len(history), "monitor": task.monitor})
     ctx.barrier()
     return FitResult(run_dir, best_epoch, best_value, history, resumed_from)
+
+
+def _interrupted(where: str, last: Path, kept: int, epochs: int, run_dir: Path) -> str:
+    if kept:
+        return (f"{where}: kept {last} with {kept} of {epochs} epoch(s) (the epoch in progress is lost); "
+                "re-run the same command with --resume to continue from there")
+    return (f"{where}: no epoch had finished, so nothing of this stage was kept (finished stages under "
+            f"{run_dir.parent} are); re-run the same command with --resume to continue")
 
 
 def _broadcast(ctx: Context, bad: int, best_epoch: int, best_value: float) -> tuple[int, int, float]:
@@ -600,15 +794,18 @@ def run_stage1(cfg: Config, out_dir: Path, *, resume: bool = False,
     """Train the rule prior; returns its directory OUT/prior (prior.pt + prior.json)."""
     from model.priors import Prior, PriorPenalty, init_from_prior
 
+    check_ranges(cfg)
     ctx = Context.create(cfg)
     seed_everything(cfg.run.seed, cfg.run.deterministic)
     manifest = open_artifacts(cfg)
+    check_out_dir(out_dir)
     tasks = stage1_tasks(cfg, manifest)
     prior_dir = out_dir / "prior"
     identity = stage1_identity(cfg, manifest)
     if resume:
         check_resumable(out_dir, identity)
         if (prior_dir / "prior.json").exists():
+            _check_prior_readable(prior_dir, manifest)
             return prior_dir
     if ctx.dist.is_main:
         write_run_metadata(out_dir, cfg, manifest, {"stage": 1, "tasks": [t.name for t in tasks]}, identity=identity)
@@ -620,6 +817,8 @@ def run_stage1(cfg: Config, out_dir: Path, *, resume: bool = False,
     for i, task in enumerate(tasks):
         train_ds = make_dataset(cfg, "train", task.rule_names, city=cfg.data.train_city)
         val_ds = make_dataset(cfg, "val", task.rule_names, city=cfg.data.train_city)
+        for ds in (train_ds, val_ds):
+            _check_labelled(ctx, task, ds)
         penalty = None
         if prior is not None:  # chained: start from and regularise by the previous posterior
             init_from_prior(unwrap(model), prior, gamma_gp=cfg.stage1.gamma_gp)
@@ -638,14 +837,44 @@ def run_stage1(cfg: Config, out_dir: Path, *, resume: bool = False,
     return prior_dir
 
 
+def _check_labelled(ctx: Context, task: Task, ds) -> None:
+    """Stage 1 trains only on samples labelled for every rule of the task: none at all is an
+    error naming the rules; a partial coverage is reported (those samples are masked)."""
+    full = ds.rule_mask.all(1)
+    where = f"{ds.role!r} samples of {ds.root}"
+    if len(ds) and not full.any():
+        raise TrainingError(
+            f"{task.name}: none of the {len(ds)} {where} has a label for every rule of {task.rule_names} "
+            f"(coverage {', '.join(f'{r} {c:.0%}' for r, c in ds.label_coverage().items())}): fix the failing "
+            "rules and re-run `shift-label build`, or train on other rule sets (--set stage1.rule_sets=...)")
+    missing = int((~full).sum())
+    if missing and ctx.dist.is_main:
+        from rich.console import Console
+
+        worst = ", ".join(f"{r} {c:.0%}" for r, c in ds.label_coverage().items() if c < 1.0)
+        Console(stderr=True).print(
+            f"note: {task.name}: {missing} of {len(ds)} {where} lack a label for some rule (labelled: {worst}); "
+            "they are masked out of the stage-1 loss, not treated as compliant", highlight=False, markup=False,
+            soft_wrap=True)
+
+
+def _check_prior_readable(prior_dir: Path, manifest: dict[str, Any]) -> None:
+    """--resume reuses a finished prior only if it loads (a corrupt one: delete it, one line)."""
+    from model.priors import Prior
+
+    Prior.load(prior_dir, expected_data_hashes={"dataset_id": str(manifest.get("dataset_id"))})
+
+
 def run_stage2(cfg: Config, out_dir: Path, prior_path: Path | None = None, *,
                resume: bool = False, stop_at: StopHook | None = None) -> FitResult:
     """Train the posterior on the ground-truth anchors (regularised by the prior if given)."""
     from model.priors import Prior, PriorPenalty, init_from_prior
 
+    check_ranges(cfg)
     ctx = Context.create(cfg)
     seed_everything(cfg.run.seed + 1, cfg.run.deterministic)  # stage 2 draws its own streams
     manifest = open_artifacts(cfg)
+    check_out_dir(out_dir)
     if resume:  # before run.json is rewritten: a finished run of another config is not "done"
         check_resumable(out_dir, run_identity(cfg, manifest))
     if cfg.model.uses_prior and prior_path is None:
@@ -691,9 +920,11 @@ def model_cfg_mismatch(prior, cfg: Config) -> str:
 def run_full(cfg: Config, out_dir: Path, *, resume: bool = False, prior_cache: Path | None = None,
              stop_at: StopHook | None = None) -> tuple[FitResult, Path | None]:
     """Stage 1 (if the model uses a prior; cached by `stage1_key` under prior_cache) + stage 2."""
+    check_ranges(cfg)
+    manifest = open_artifacts(cfg)  # a bad artifact dir is refused before --out is touched
+    check_out_dir(out_dir)
     prior_path = None
     if cfg.model.uses_prior:
-        manifest = open_artifacts(cfg)
         s1_dir = (prior_cache / stage1_key(cfg, manifest)) if prior_cache else out_dir / "stage1"
         prior_path = run_stage1(cfg, s1_dir, resume=resume or prior_cache is not None,
                                 stop_at=stop_at)
@@ -707,8 +938,8 @@ def load_trained(cfg: Config, run_dir: Path, device: torch.device, num_anchors: 
     ck = run_dir / "stage2" / "best.pt"
     if not ck.exists():
         raise TrainingError(f"{run_dir} holds no trained model ({ck} missing); run `shift-train run` first")
-    state = torch.load(ck, map_location="cpu", weights_only=False)
-    model.load_state_dict(state["model"])
+    state = load_checkpoint(ck, "cpu")
+    _load_weights(model, state, ck)
     set_temperature(model, cfg.stage2.temperature)
     model.to(device)
     load_sn_state(model, state["sn"])

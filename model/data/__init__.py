@@ -6,14 +6,16 @@
 from model.data.dataset import (
     ArtifactDataset,
     ArtifactError,
+    ArtifactInvalid,
     ArtifactSchemaError,
     make_loader,
     read_manifest,
     resolve_rules,
 )
 from model.data.schema import ARTIFACT_SCHEMA_VERSION
+from model.data.validate import validate_artifacts
 
 __all__ = [
-    "ARTIFACT_SCHEMA_VERSION", "ArtifactDataset", "ArtifactError", "ArtifactSchemaError",
-    "make_loader", "read_manifest", "resolve_rules",
+    "ARTIFACT_SCHEMA_VERSION", "ArtifactDataset", "ArtifactError", "ArtifactInvalid", "ArtifactSchemaError",
+    "make_loader", "read_manifest", "resolve_rules", "validate_artifacts",
 ]

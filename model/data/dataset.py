@@ -10,13 +10,18 @@
 What is read, and how:
 * ``manifest.json`` first: missing -> the build is incomplete (it is written last); another
   ``schema_version`` -> :class:`ArtifactSchemaError` naming both versions and the fix.
+* then the whole directory is checked against the contract by ``model.data.validate`` (schema,
+  uniqueness, list lengths, K, raster shard headers and sizes; once per process): a breach is
+  :class:`ArtifactInvalid`, one line naming the file, the problem and the fix.
 * ``samples.parquet`` with pyarrow (only the needed columns), filtered by ``role``, ``city``
   (a city ``boston``/``singapore`` or a map location name) and a seeded ``fraction`` subset.
 * rule labels with ``pyarrow.dataset`` over the hive partitions ``split=/rule=``, filtered by
   split and rule before reading, and densified once into ``[N, R, K]`` bool (vectorised).
-  A (sample, rule) without a label row (its rule raised during labelling) is handled by
-  ``missing_labels``: ``"mask"`` (default: the label is all-True and ``Batch.rule_mask`` is
-  False there), ``"drop"`` (the sample is left out) or ``"error"``.
+  A (sample, rule) without a label row (its rule raised during labelling) has *no* label:
+  ``labelled`` / ``Batch.rule_mask`` is False there and losses must mask it (the placeholder in
+  ``rule_labels`` is all-True). ``missing_labels``: ``"mask"`` (default), ``"drop"`` (the sample
+  is left out) or ``"error"``. A selected rule with no label at all among the selected samples is
+  an :class:`ArtifactError` naming it (it would otherwise look all-compliant).
 * rasters with ``np.load(mmap_mode="r")``, opened lazily in each worker process; a batch is
   gathered with one fancy index per raster shard (``__getitems__``), never per sample.
 
@@ -40,9 +45,11 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from model.api import Batch
+from model.data.errors import FIX, ArtifactError, ArtifactInvalid, ArtifactSchemaError
 from model.data.schema import (
     ANCHORS_NAME,
     ARTIFACT_SCHEMA_VERSION,
+    FAILURES_NAME,
     FUTURE_STEPS,
     LABELS_DIR,
     MANIFEST_NAME,
@@ -53,18 +60,12 @@ from model.data.schema import (
     SAMPLES_NAME,
     STATE_COLUMNS,
 )
+from model.data.validate import validate_artifacts
 
-__all__ = ["ArtifactDataset", "ArtifactError", "ArtifactSchemaError", "make_loader", "read_manifest", "resolve_rules"]
+__all__ = ["ArtifactDataset", "ArtifactError", "ArtifactInvalid", "ArtifactSchemaError", "make_loader", "read_manifest",
+           "resolve_rules"]
 
-_FIX = "re-run `shift-label build`"
-
-
-class ArtifactError(RuntimeError):
-    """An artifact directory that cannot be read (the message names the file and the fix)."""
-
-
-class ArtifactSchemaError(ArtifactError):
-    """The directory was written with another artifact schema version."""
+_FIX = FIX
 
 
 def read_manifest(root: str | Path) -> dict[str, Any]:
@@ -164,6 +165,7 @@ class ArtifactDataset(Dataset):
             raise ValueError(f"missing_labels must be 'mask', 'drop' or 'error', got {missing_labels!r}")
         self.root = Path(root)
         self.manifest = read_manifest(self.root)
+        validate_artifacts(self.root, self.manifest)  # the whole contract, once per process and directory
         self.role, self.city, self.fraction, self.seed = role, city, float(fraction), int(seed)
         self.rule_names = resolve_rules(rules, self.manifest)
 
@@ -185,6 +187,7 @@ class ArtifactDataset(Dataset):
             table = table.take(pa.array(keep))
 
         labels, have = self._read_labels(table)
+        self._check_rules_labelled(table, have)
         if self.rule_names and not have.all():
             if missing_labels == "error":
                 bad = table["sample_idx"].to_numpy()[~have.all(1)][:5]
@@ -198,7 +201,40 @@ class ArtifactDataset(Dataset):
         self._load_columns(table)
         self._mmaps: dict[int, np.ndarray] = {}
 
+    @property
+    def labelled(self) -> np.ndarray:
+        """``[N, R]`` bool: True where sample i has a label row for rule j (``Batch.rule_mask``).
+        Where it is False the label is unknown (the rule raised during labelling), not compliant:
+        ``rule_labels`` is all-True there only as a placeholder, and losses must mask it."""
+        return self.rule_mask
+
+    def label_coverage(self) -> dict[str, float]:
+        """Share of this dataset's samples labelled, per selected rule."""
+        n = max(len(self.rule_mask), 1)
+        return {r: float(self.rule_mask[:, j].sum()) / n for j, r in enumerate(self.rule_names)}
+
     # --- reading ---------------------------------------------------------------------------
+    def _check_rules_labelled(self, table: pa.Table, have: np.ndarray) -> None:
+        """A selected rule without a single label among these samples would be all-True (all
+        compliant) everywhere: refuse it, naming the rule and the fix."""
+        empty = [r for j, r in enumerate(self.rule_names) if not have[:, j].any()]
+        if not empty:
+            return
+        where = f"{table.num_rows} {self.role!r} samples" + (f" in {self.city!r}" if self.city else "")
+        fails = ""
+        fpath = self.root / FAILURES_NAME
+        if fpath.is_file():
+            try:
+                ft = pq.read_table(fpath, columns=["rule"])
+                n_f = int(pc.sum(pc.is_in(ft["rule"], pa.array(empty))).as_py() or 0)
+                fails = f"; {fpath} lists {n_f} failure(s) of {'it' if len(empty) == 1 else 'them'}"
+            except (pa.ArrowException, OSError, KeyError):
+                pass
+        raise ArtifactError(
+            f"rule(s) {empty} have no label for any of the {where} of {self.root} (the rule raised on every "
+            f"sample during labelling{fails}): fix the rule and re-run `shift-label build`, or leave it out of the "
+            f"rules trained on (e.g. --set stage1.rule_sets=... without the set that holds it)")
+
     def _read_anchors(self) -> torch.Tensor:
         path = self.root / ANCHORS_NAME
         if not path.is_file():

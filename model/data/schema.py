@@ -7,6 +7,8 @@ names here.
 
 from __future__ import annotations
 
+import pyarrow as pa
+
 ARTIFACT_SCHEMA_VERSION = 1
 
 MANIFEST_NAME = "manifest.json"
@@ -38,3 +40,25 @@ RULE_SETS: dict[str, tuple[str, ...]] = {
     "drivability": ("drivable_area",),
     "stop": ("red_light", "right_of_way", "pedestrian_crossing"),
 }
+
+#: Arrow types of the contract (ARTIFACTS.md; the same as pipeline/labelling/schema.py, copied
+#: because ``model`` never imports ``pipeline``). ``model.data.validate`` checks files against them.
+SAMPLE_TYPES: dict[str, pa.DataType] = {
+    "sample_idx": pa.int32(), "token": pa.string(), "instance_token": pa.string(),
+    "sample_token": pa.string(), "split": pa.string(), "role": pa.string(), "location": pa.string(),
+    "city": pa.string(), "scene_name": pa.string(), "timestamp_us": pa.int64(), "x": pa.float64(),
+    "y": pa.float64(), "yaw": pa.float64(), "velocity": pa.float32(), "acceleration": pa.float32(),
+    "yaw_rate": pa.float32(), "state_nan_mask": pa.int8(), "future": pa.list_(pa.float32(), 2 * FUTURE_STEPS),
+    "gt_class": pa.int16(), "gt_distance": pa.float32(), "raster_file": pa.string(), "raster_row": pa.int32(),
+}
+LABEL_TYPES: dict[str, pa.DataType] = {
+    "sample_idx": pa.int32(), "token": pa.string(), "rule_hash": pa.string(), "n_compliant": pa.int16(),
+    "active": pa.bool_(), "compliant": pa.list_(pa.bool_()),
+}
+FAILURE_TYPES: dict[str, pa.DataType] = {
+    "token": pa.string(), "stage": pa.string(), "error_type": pa.string(), "message": pa.string(),
+    "split": pa.string(), "rule": pa.string(),
+}
+SPLITS: tuple[str, ...] = ("mini_train", "mini_val", "train", "train_val", "val")
+CITIES: tuple[str, ...] = ("boston", "singapore")
+RASTER_CHANNELS = 3
