@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from rich.console import Console
 from rich.progress import (
     BarColumn,
     MofNCompleteColumn,
@@ -22,4 +23,7 @@ def counting_progress(unit: str, enabled: bool = True) -> Progress:
         TimeElapsedColumn(),
         TimeRemainingColumn(),
         disable=not enabled,
+        # stderr: stdout carries only the command's result (a path, a table), so
+        # `DS=$(shift-label build ...)` captures the dataset directory and nothing else.
+        console=Console(stderr=True),
     )

@@ -5,6 +5,13 @@
     ``candidate.py``    the current code (what a reviewer edits; hash recorded in the JSON)
     ``trial.png``       a trial scene with compliant / violating anchors drawn
 
+Content addressing: a candidate's code is identified by the sha256 of the ``candidate.py``
+bytes (:meth:`CandidateStore.read_code`). ``shift-rules review`` shows those bytes with that
+hash, and ``--approve [--sha256 PREFIX]`` pins exactly the bytes it read once, after
+re-running the static check and the trial on them. The record's ``findings`` / ``trial`` /
+``status`` are a report for the reviewer, never trusted at approval: the record is an editable
+file like any other in the workspace.
+
 Statuses: ``pending`` (checks and trial passed, awaiting review), ``failed`` (no attempt
 passed; a reviewer may edit and re-check it), ``approved`` (written to ``rules/``),
 ``rejected`` (with a reason).
@@ -125,6 +132,19 @@ class CandidateStore:
             if statuses is None or c.status in statuses:
                 out.append(c)
         return out
+
+    def code_path(self, cid: str) -> Path:
+        return self.dir(cid) / "candidate.py"
+
+    def read_code(self, cid: str) -> tuple[bytes, str]:
+        """The bytes of ``candidate.py`` (read once) and their sha256 hex digest."""
+        path = self.code_path(cid)
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError as e:
+            raise CandidateError(f"{path} is missing; regenerate the candidate with "
+                                 "`shift-rules generate` or restore the file") from e
+        return data, hashlib.sha256(data).hexdigest()
 
     def png_path(self, cid: str) -> Path:
         return self.dir(cid) / "trial.png"

@@ -24,7 +24,6 @@ import importlib
 import inspect
 import json
 import re
-import tomllib
 from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -213,7 +212,10 @@ def _describe_class(cls) -> str:
 
 
 def rule_passages(rules_dir: Path) -> tuple[list[Passage], list[str]]:
-    """Approved rules as examples: only files whose sha256 matches their TOML (hash-pinned)."""
+    """Approved rules as examples: only files the labeller's own loader accepts (content hash
+    and a trusted approval signature), so a hand re-hashed rule never reaches the prompt."""
+    from pipeline.rulekit.loader import RuleIntegrityError, load_rule
+
     out: list[Passage] = []
     skipped: list[str] = []
     if not rules_dir.is_dir():
@@ -221,19 +223,19 @@ def rule_passages(rules_dir: Path) -> tuple[list[Passage], list[str]]:
     for py in sorted(rules_dir.glob("*.py")):
         if py.name.startswith("_"):
             continue
-        meta_path = py.with_suffix(".toml")
         try:
-            meta = tomllib.loads(meta_path.read_text())
-        except (OSError, tomllib.TOMLDecodeError) as e:
-            skipped.append(f"{py.name}: no readable {meta_path.name} ({e})")
+            rule = load_rule(py)
+        except (RuleIntegrityError, OSError, UnicodeDecodeError) as e:
+            skipped.append(f"{py.name}: not an approved rule ({e})")
             continue
-        code = py.read_bytes()
-        if meta.get("sha256") != hashlib.sha256(code).hexdigest():
-            skipped.append(f"{py.name}: sha256 does not match {meta_path.name} (not approved as is)")
+        code = rule.source
+        rule_id, text = rule.id, rule.text
+        try:
+            code.decode()
+        except UnicodeDecodeError:
+            skipped.append(f"{py.name}: not UTF-8")
             continue
-        rule_id = meta.get("id", py.stem)
-        text = meta.get("text", "")
-        body = (f"Example rule `{rule_id}` (rule set {meta.get('rule_set', '?')}): {text}\n"
+        body = (f"Example rule `{rule_id}` (rule set {rule.rule_set}): {text}\n"
                 f"```python\n{code.decode()}\n```")
         out.append(Passage(f"rule:{rule_id}", "rule", f"approved rule {rule_id}", _clip(body),
                            layers_in(code.decode()), str(py.name)))

@@ -6,7 +6,10 @@
     shift-rules review               review pending candidates (interactive), or
     shift-rules review --list        / review <id> --approve / review <id> --reject --reason "..."
     shift-rules index                build or inspect the retrieval index; --query to test it
-    shift-rules pin <id> --reviewer  re-approve a hand-edited rule in rules/ (static checks, new hash)
+    shift-rules pin <id> --reviewer  (re-)approve a hand-edited or hand-written rule in rules/
+                                     (static check + sandboxed trial, then a signed approval)
+    shift-rules keys                 the approval keys: where the signing key lives, which
+                                     public keys are trusted; --trust FILE.pub, --init
 """
 
 from __future__ import annotations
@@ -23,8 +26,8 @@ app = typer.Typer(
         "Author traffic-rule checks with a local LLM and a human in the loop. `generate` drafts a "
         "rule function from a natural-language rule (RAG over the nuScenes map API + Ollama), "
         "checks it statically, runs it in a sandbox on a few scenes and stores it as a pending "
-        "candidate; `review` shows candidates and approves them into rules/ (hash-pinned, with "
-        "provenance) or rejects them. Paths are relative to the workspace (--workspace, "
+        "candidate; `review` shows candidates and approves them into rules/ (hash-pinned, signed, "
+        "with provenance) or rejects them. Paths are relative to the workspace (--workspace, "
         "$SHIFT_WORKSPACE, or the current directory)."
     ),
     no_args_is_help=True,
@@ -42,6 +45,16 @@ EmbedderOpt = typer.Option("auto", "--embedder", help="Retrieval embedder: auto 
 def _fail(console: Console, msg: str, code: int = 1) -> None:
     console.print(f"[bold red]error:[/bold red] {msg}", highlight=False)
     raise typer.Exit(code)
+
+
+def _fail_escaped(console: Console, msg: str, code: int = 1) -> None:
+    """``_fail`` for messages that may carry untrusted text (rule/candidate content, paths):
+    control characters and rich markup are escaped."""
+    from rich.markup import escape
+
+    from pipeline.confine import escape_text
+
+    _fail(console, escape(escape_text(str(msg), 4000)), code)
 
 
 @app.command()
@@ -124,7 +137,8 @@ def review(
     candidate_id: str | None = typer.Argument(None, help="Candidate id (see --list)."),
     list_: bool = typer.Option(False, "--list", help="Print the reviewable candidates, one per line: id, status, rule."),
     all_: bool = typer.Option(False, "--all", help="With --list: every candidate, whatever its status."),
-    approve_: bool = typer.Option(False, "--approve", help="Approve <id> into rules/."),
+    approve_: bool = typer.Option(False, "--approve", help="Approve <id> into rules/: re-runs the static check and the trial on candidate.py's bytes, then pins and signs exactly those bytes."),
+    sha256: str | None = typer.Option(None, "--sha256", help="With --approve: the sha256 (at least 8 leading hex digits) that `review <id>` showed; refused if candidate.py no longer has it."),
     reject_: bool = typer.Option(False, "--reject", help="Reject <id> (needs --reason)."),
     reason: str | None = typer.Option(None, "--reason", help="Why the candidate is rejected."),
     reviewer: str | None = typer.Option(None, "--reviewer", help="Who approves (default: $SHIFT_REVIEWER or the login name)."),
@@ -132,11 +146,17 @@ def review(
     rule_set: str | None = typer.Option(None, "--rule-set", help="Rule set of the approved rule (default: generated)."),
     replace: bool = typer.Option(False, "--replace", help="Allow approving over an existing rule file."),
     recheck_: bool = typer.Option(False, "--recheck", help="Re-run the checks and the trial on candidate.py (after an edit)."),
-    dataroot: Path | None = typer.Option(None, "--dataroot", help="Trial world for --recheck (default: the one the candidate used)."),
+    dataroot: Path | None = typer.Option(None, "--dataroot", help="Trial world for --recheck (default: the one the candidate used) and --approve (default: the embedded world)."),
     version: str | None = typer.Option(None, "--version", help="Table version for --dataroot."),
     workspace: Path | None = WorkspaceOpt,
 ) -> None:
-    """Review candidates: interactive by default; --list, --approve, --reject for scripts."""
+    """Review candidates: interactive by default; --list, --approve, --reject for scripts.
+
+    `review <id>` prints candidate.py (control and escape characters shown escaped) and its
+    sha256; `review <id> --approve --sha256 <prefix>` approves exactly those bytes. Approval
+    re-runs the static check and the trial (the verdict in candidate.json is not trusted) and
+    signs the approval with your key (see `shift-rules keys`).
+    """
     from pipeline.authoring.candidates import CandidateError, CandidateStore
     from pipeline.authoring.review import (
         REVIEWABLE,
@@ -150,6 +170,9 @@ def review(
     )
     from pipeline.authoring.trial import TrialWorldError
     from pipeline.authoring.workspace import Workspace, WorldMissing
+    from pipeline.confine import escape_text
+    from pipeline.rulekit.loader import RuleIntegrityError
+    from pipeline.rulekit.trust import TrustError
 
     console = Console(highlight=False)  # wraps: code and tables fit the terminal
     err = Console(stderr=True, highlight=False, soft_wrap=True)
@@ -158,17 +181,25 @@ def review(
     who = reviewer or default_reviewer()
     if sum([list_, approve_, reject_, recheck_]) > 1:
         _fail(err, "use one of --list, --approve, --reject, --recheck at a time", 2)
+    if sha256 is not None and not approve_:
+        _fail(err, "--sha256 goes with --approve", 2)
     try:
         if list_:
             for c in store.list(None if all_ else REVIEWABLE):
-                typer.echo(f"{c.id}\t{c.status}\t{c.rule_text}")
+                typer.echo(f"{escape_text(c.id)}\t{escape_text(c.status)}\t{escape_text(c.rule_text, 2000)}")
             return
         if (approve_ or reject_ or recheck_) and not candidate_id:
             _fail(err, "name the candidate: shift-rules review <id> --approve (ids: --list)", 2)
         if approve_:
             path = approve(store, ws, candidate_id, reviewer=who, rule_id=rule_id,
-                           rule_set=rule_set, replace=replace)
-            console.print(f"approved {candidate_id}: wrote {path} (and {path.with_suffix('.toml').name})")
+                           rule_set=rule_set, replace=replace, expect_sha256=sha256,
+                           dataroot=dataroot, version=version)
+            c = store.load(candidate_id)
+            console.print(f"approved {candidate_id}: wrote {path} (and "
+                          f"{path.with_suffix('.toml').name}), sha256 {c.rule.get('sha256')}, "
+                          "checks and trial re-run on these bytes, approval signed",
+                          markup=False, soft_wrap=True)
+            console.print(f"rule text: {escape_text(c.rule_text, 2000)}", markup=False, soft_wrap=True)
             return
         if reject_:
             reject(store, candidate_id, reviewer=who, reason=reason or "")
@@ -192,8 +223,9 @@ def review(
             _fail(err, "interactive review needs a terminal; use --list, "
                        "<id> --approve or <id> --reject --reason \"...\"", 2)
         interactive(console, store, ws)
-    except (ReviewError, CandidateError, WorldMissing, TrialWorldError) as e:
-        _fail(err, str(e))
+    except (ReviewError, CandidateError, WorldMissing, TrialWorldError, RuleIntegrityError,
+            TrustError) as e:
+        _fail_escaped(err, str(e))
 
 
 @app.command()
@@ -233,44 +265,99 @@ def index(
 
 @app.command()
 def pin(
-    rule_id: str = typer.Argument(..., help="Id of a rule in rules/ whose source was edited by hand."),
-    reviewer: str = typer.Option(..., "--reviewer", help="Who reviewed the edited source (recorded as approved_by)."),
+    rule_id: str = typer.Argument(..., help="Id of a rule in rules/ (rules/<id>.py) edited or written by hand."),
+    reviewer: str = typer.Option(..., "--reviewer", help="Who reviewed the source (recorded as approved_by)."),
+    text: str | None = typer.Option(None, "--text", help="The rule in words (required for a new rule without a .toml; replaces the recorded one otherwise)."),
+    rule_set: str | None = typer.Option(None, "--rule-set", help="Rule set, e.g. stop or drivability (required for a new rule)."),
+    author: str | None = typer.Option(None, "--author", help="Author of a new rule (default: the reviewer)."),
+    dataroot: Path | None = typer.Option(None, "--dataroot", help="Trial world (default: the embedded one, generated if missing)."),
+    version: str | None = typer.Option(None, "--version", help="Table version for --dataroot."),
     workspace: Path | None = WorkspaceOpt,
 ) -> None:
-    """Re-approve a hand-edited rule in place: static checks, then a new pinned sha256.
+    """(Re-)approve a rule in rules/ as it is on disk: the full checks, then a signed approval.
 
-    The labeller refuses a rule whose source no longer matches the sha256 in its .toml. After a
-    maintainer has edited and reviewed a rule file, `pin` runs the same static checks as for LLM
-    candidates and re-pins it, keeping its text, rule set and provenance and recording the
-    reviewer, the time and the previous hash. `shift-label build` then relabels only this rule.
+    The labeller refuses a rule whose source no longer matches the sha256 in its .toml, or
+    whose approval signature does not verify (a hand re-hash is not an approval). After a
+    maintainer has edited and reviewed a rule file, `pin` runs the static check and the
+    sandboxed trial (the same as for LLM candidates) on the file's bytes and re-pins exactly
+    those bytes, keeping text, rule set and provenance and recording the reviewer, the time
+    and the previous hash; the approval is signed with your key (`shift-rules keys`). A new
+    hand-written rules/<id>.py without a .toml is pinned with --text and --rule-set. A rule
+    that is already approved as it is is left untouched. `shift-label build` then relabels
+    only this rule.
     """
-    from pipeline.authoring.static_check import check_source, errors
-    from pipeline.authoring.workspace import Workspace
-    from pipeline.rulekit.loader import RuleIntegrityError, read_meta, write_rule
+    from pipeline.authoring.review import ReviewError, pin_rule
+    from pipeline.authoring.trial import TrialWorldError
+    from pipeline.authoring.workspace import Workspace, WorldMissing
+    from pipeline.rulekit.loader import RuleIntegrityError
+    from pipeline.rulekit.trust import TrustError
 
     console = Console(highlight=False, soft_wrap=True)
-    rules_dir = Workspace.resolve(workspace).rules_dir
-    py_path, toml_path = rules_dir / f"{rule_id}.py", rules_dir / f"{rule_id}.toml"
-    if not py_path.is_file():
-        _fail(console, f"no rule file {py_path}; `shift-rules review` approves new rules")
+    ws = Workspace.resolve(workspace)
     try:
-        meta = read_meta(toml_path)
-    except RuleIntegrityError as exc:
-        _fail(console, str(exc))
-    code = py_path.read_text(encoding="utf-8")
-    bad = errors(check_source(code))
-    if bad:
-        _fail(console, f"{py_path} fails the static checks, not pinned: " + "; ".join(map(str, bad)))
-    import hashlib
+        r = pin_rule(ws, rule_id, reviewer=reviewer, text=text, rule_set=rule_set, author=author,
+                     dataroot=dataroot, version=version)
+    except (ReviewError, RuleIntegrityError, TrustError, WorldMissing, TrialWorldError) as exc:
+        _fail_escaped(console, str(exc))
+    sha = r["sha256"]
+    if r["status"] == "unchanged":
+        console.print(f"{rule_id}: unchanged (sha256 {sha[:12]}, approval verifies), nothing to pin",
+                      markup=False)
+    elif r["status"] == "new":
+        console.print(f"{rule_id}: new rule pinned, sha256 {sha[:12]}, approved by {reviewer} "
+                      "(static check and trial passed; approval signed)", markup=False)
+    else:
+        prev = r.get("previous_sha256")
+        was = f"was {prev[:12]}" if prev else f"same bytes, re-approved: {r['reason']}"
+        console.print(f"{rule_id}: pinned sha256 {sha[:12]} ({was}), approved by {reviewer} "
+                      "(static check and trial passed; approval signed)", markup=False)
 
-    new_hash = hashlib.sha256(code.encode("utf-8")).hexdigest()
-    if new_hash == meta["sha256"]:
-        console.print(f"{rule_id}: unchanged (sha256 {new_hash[:12]}), nothing to pin")
-        return
-    prov = {k: v for k, v in meta["provenance"].items() if k != "approved_at"}
-    prov |= {"approved_by": reviewer, "previous_sha256": meta["sha256"]}
-    write_rule(rules_dir, rule_id, code, {"text": meta["text"], "rule_set": meta["rule_set"], "provenance": prov})
-    console.print(f"{rule_id}: pinned sha256 {new_hash[:12]} (was {meta['sha256'][:12]}), approved by {reviewer}")
+
+@app.command()
+def keys(
+    trust_file: Path | None = typer.Option(None, "--trust", help="Trust the approvals of this public key file (ed25519 one-line or PEM): copied into <keys dir>/trusted/."),
+    init: bool = typer.Option(False, "--init", help="Create your signing key now (otherwise it is created on your first approval)."),
+) -> None:
+    """Approval keys: where your signing key lives and which public keys are trusted.
+
+    Approvals (`review --approve`, `pin`) are Ed25519 signatures made with the private key in
+    $SHIFT_KEYS_DIR (default ~/.config/shift/keys), outside any workspace. The loader accepts a
+    rule only if its approval verifies under a trusted key: the project's maintainer key
+    (embedded; the shipped rules), your own, and the .pub files in the keys directory and its
+    trusted/ subdirectory.
+    """
+    import os
+
+    from pipeline.rulekit import trust
+
+    console = Console(highlight=False, soft_wrap=True)
+    d = trust.keys_dir()
+    try:
+        if init:
+            signer = trust.local_signer(workspace=None)
+            console.print(f"signing key {signer.key_id}: {signer.path}", markup=False)
+        if trust_file is not None:
+            pub = trust.parse_public(Path(trust_file).read_bytes(), str(trust_file))
+            kid = trust.key_id_of(pub)
+            dest = d / "trusted" / f"{kid}.pub"
+            dest.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+            dest.write_text(trust.format_public(pub, f"trusted from {Path(trust_file).name}"))
+            console.print(f"trusted key {kid}: {dest}", markup=False)
+        src = "$SHIFT_KEYS_DIR" if os.environ.get("SHIFT_KEYS_DIR") else "default"
+        console.print(f"keys directory: {d} ({src})", markup=False)
+        priv = d / trust.SIGNING_KEY_NAME
+        if priv.is_file():
+            signer = trust.local_signer(create=False)
+            console.print(f"signing key: {signer.key_id} {priv} (public: {d / trust.SIGNING_PUB_NAME})",
+                          markup=False)
+        else:
+            console.print("signing key: none yet (created on your first approval, or with --init)",
+                          markup=False)
+        console.print("trusted keys:", markup=False)
+        for k in trust.trusted_keys().values():
+            console.print(f"  {k.key_id}  {k.origin}", markup=False)
+    except (trust.TrustError, OSError) as exc:
+        _fail_escaped(console, str(exc))
 
 
 if __name__ == "__main__":

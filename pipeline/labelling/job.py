@@ -886,6 +886,8 @@ def _assemble(cfg, out, ds_dir, base_dir, samples, aset, rules, raster, identity
             "samples_by_split": {s: int(n) for s, n in _count(samples.column("split").to_pylist()).items()},
             "failures": len(failures),
             "failures_by_stage": _count([f.stage for f in failures]),
+            "failures_by_rule": {r.id: sum(f.rule == r.id and f.stage in ("rule", "context") for f in failures)
+                                 for r in rules},
             "label_rows": label_rows,
             "chunks": len(layout),
         },

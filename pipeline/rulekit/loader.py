@@ -16,8 +16,17 @@ Format (shared with the LLM authoring tool, which writes the same on approval)::
                            model = "..."          # optional (llm)
                            candidate_id = "..."   # optional (llm)
 
-Only rules whose ``.py`` bytes hash to the pinned ``sha256`` are loaded; anything else raises
-:class:`RuleIntegrityError` naming the file and the fix. The registry (timm style) is simply
+                           [approval]             # written by shift-rules, see trust.py
+                           scheme = "ed25519-v1"
+                           key_id = "<16 hex>"
+                           signed = ["id", "sha256", ...]
+                           signature = "<base64 Ed25519 signature>"
+
+Only rules whose ``.py`` bytes hash to the pinned ``sha256`` *and* whose ``[approval]``
+signature verifies under a trusted key (:mod:`pipeline.rulekit.trust`: the embedded maintainer
+key, or the user's keys outside the workspace) are loaded; anything else raises
+:class:`RuleIntegrityError` naming the file and the fix. Re-hashing an edited rule into its
+``.toml`` by hand is therefore refused: a checksum is not an approval. The registry (timm style) is simply
 ``{rule.id: rule}`` over :func:`load_rules` (see :func:`registry`).
 """
 
@@ -27,7 +36,6 @@ import ast
 import hashlib
 import json
 import re
-import sys
 import tomllib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -45,7 +53,8 @@ RULE_ID_PATTERN = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 REQUIRED_KEYS: tuple[str, ...] = ("id", "text", "rule_set", "sha256")
 REQUIRED_PROVENANCE: tuple[str, ...] = ("source", "author", "approved_by", "approved_at")
 KNOWN_RULE_SETS: tuple[str, ...] = ("drivability", "stop")
-FIX_HINT = "re-approve it with `shift-rules review` or restore the file (e.g. `git checkout rules/`)"
+FIX_HINT = ("re-approve it after the full checks with `shift-rules pin {rid} --reviewer NAME` "
+            "(candidates: `shift-rules review`), or restore it (`git checkout rules/`)")
 
 
 class RuleIntegrityError(RuntimeError):
@@ -89,7 +98,7 @@ def sha256_file(path: Path) -> str:
 
 
 def _integrity(path: Path, problem: str) -> RuleIntegrityError:
-    return RuleIntegrityError(f"rule file {path}: {problem}; {FIX_HINT}.")
+    return RuleIntegrityError(f"rule file {path}: {problem}; {FIX_HINT.format(rid=Path(path).stem)}.")
 
 
 def read_meta(toml_path: Path) -> dict:
@@ -119,8 +128,28 @@ def module_doc(source: bytes) -> str:
         return ""
 
 
-def load_rule(py_path: Path) -> LoadedRule:
-    """Read one rule from ``<rule_id>.py`` and its sibling ``.toml``, verifying the hash."""
+def trusted_keys_for(rules_dir: Path) -> dict:
+    """The approval keys the loader accepts for ``rules_dir`` (user keys stored inside the
+    checkout that holds it are ignored, see :func:`pipeline.rulekit.trust.guarded_root`)."""
+    from pipeline.rulekit.trust import guarded_root, trusted_keys
+
+    return trusted_keys(workspace=guarded_root(rules_dir))
+
+
+def verify_approval(py_path: Path, meta: Mapping, keys: Mapping | None = None):
+    """The trusted key that approved ``meta`` (RuleIntegrityError naming the file otherwise)."""
+    from pipeline.rulekit.trust import TrustError, verify_meta
+
+    py_path = Path(py_path)
+    try:
+        return verify_meta(meta, trusted_keys_for(py_path.parent) if keys is None else keys)
+    except TrustError as exc:
+        raise _integrity(py_path.with_suffix(".toml"), f"not an approval: {exc}") from exc
+
+
+def load_rule(py_path: Path, *, keys: Mapping | None = None) -> LoadedRule:
+    """Read one rule from ``<rule_id>.py`` and its sibling ``.toml``, verifying the hash and the
+    approval signature (``keys``: trusted keys, default :func:`trusted_keys_for`)."""
     py_path = Path(py_path)
     rule_id = py_path.stem
     toml_path = py_path.with_suffix(".toml")
@@ -137,6 +166,7 @@ def load_rule(py_path: Path) -> LoadedRule:
             f"content hash mismatch: expected sha256 {meta['sha256']} (from {toml_path.name}), "
             f"actual {actual}; the rule was changed after approval",
         )
+    verify_approval(py_path, meta, keys)
     return LoadedRule(
         id=rule_id,
         text=meta["text"],
@@ -160,7 +190,8 @@ def load_rules(rules_dir: Path = DEFAULT_RULES_DIR, select: Sequence[str] | None
     Raises:
         FileNotFoundError: ``rules_dir`` does not exist.
         RuleIntegrityError: a selected rule is unknown, lacks or has corrupt metadata, has an id
-            mismatch, or its code hash differs from the pinned one. An orphan ``.toml`` with no
+            mismatch, its code hash differs from the pinned one, or its approval signature does
+            not verify under a trusted key (:mod:`pipeline.rulekit.trust`). An orphan ``.toml`` with no
             ``.py`` is refused too (a rule whose code went missing must not vanish silently).
     """
     rules_dir = Path(rules_dir)
@@ -179,7 +210,8 @@ def load_rules(rules_dir: Path = DEFAULT_RULES_DIR, select: Sequence[str] | None
             raise RuleIntegrityError(
                 f"unknown rule id(s) {unknown} in {rules_dir}; available: {ids}"
             )
-    return [load_rule(rules_dir / f"{rule_id}.py") for rule_id in wanted]
+    keys = trusted_keys_for(rules_dir)
+    return [load_rule(rules_dir / f"{rule_id}.py", keys=keys) for rule_id in wanted]
 
 
 def registry(rules: Sequence[LoadedRule]) -> dict[str, LoadedRule]:
@@ -243,36 +275,49 @@ def dumps_toml(meta: Mapping) -> str:
 
 
 
-def write_rule(rules_dir: Path, rule_id: str, code: str | bytes, meta: Mapping) -> Path:
-    """Write ``<rule_id>.py`` and ``<rule_id>.toml`` atomically, pinning the code's sha256.
+def write_rule(rules_dir: Path, rule_id: str, code: str | bytes, meta: Mapping, *,
+               signer=None) -> Path:
+    """Approve a rule: write ``<rule_id>.py`` (exactly ``code``'s bytes) and a signed
+    ``<rule_id>.toml`` atomically.
 
     ``meta`` holds ``text``, ``rule_set`` and ``provenance`` (``source``, ``author``,
     ``approved_by``, optional ``approved_at`` (defaults to now, UTC), ``model``,
-    ``candidate_id``); ``id`` and ``sha256`` are filled in here. The ``.toml`` is written
-    last: a crash in between leaves a hash mismatch that the loader refuses, never a rule that
-    runs unapproved code. Returns the ``.py`` path.
+    ``candidate_id``); ``id``, ``sha256`` and ``[approval]`` are filled in here, the approval
+    signed by ``signer`` (default: the local key, :func:`pipeline.rulekit.trust.local_signer`,
+    created on first use outside the workspace). Callers are the approval paths
+    (``shift-rules review --approve``, ``shift-rules pin``), which run the full checks first.
+    A ``.py`` that already holds these bytes is not rewritten. The ``.toml`` is written last: a
+    crash in between leaves a hash mismatch that the loader refuses, never a rule that runs
+    unapproved code. Returns the ``.py`` path.
     """
     from datetime import UTC, datetime
+
+    from pipeline.rulekit.trust import guarded_root, local_signer, sign_meta
 
     if not RULE_ID_PATTERN.match(rule_id):
         raise ValueError(f"invalid rule id {rule_id!r}: use lowercase letters, digits and _ (start with a letter)")
     rules_dir = Path(rules_dir)
-    rules_dir.mkdir(parents=True, exist_ok=True)
     data = code.encode("utf-8") if isinstance(code, str) else bytes(code)
     prov = dict(meta.get("provenance", {}))
     prov.setdefault("approved_at", datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"))
     missing = [k for k in REQUIRED_PROVENANCE if not prov.get(k)]
     if missing or not meta.get("text") or not meta.get("rule_set"):
         raise ValueError(f"rule metadata lacks {missing or ['text/rule_set']}")
+    first = (*REQUIRED_PROVENANCE, "model", "candidate_id")
     full = {
         "id": rule_id,
         "text": str(meta["text"]),
         "rule_set": str(meta["rule_set"]),
         "sha256": hashlib.sha256(data).hexdigest(),
-        "provenance": {k: prov[k] for k in (*REQUIRED_PROVENANCE, "model", "candidate_id") if k in prov}
-        | {k: v for k, v in prov.items() if k not in (*REQUIRED_PROVENANCE, "model", "candidate_id")},
+        "provenance": {k: prov[k] for k in first if k in prov}
+        | {k: v for k, v in prov.items() if k not in first},
     }
+    if signer is None:
+        signer = local_signer(workspace=guarded_root(rules_dir))
+    full["approval"] = sign_meta(full, signer)
+    rules_dir.mkdir(parents=True, exist_ok=True)
     py_path = rules_dir / f"{rule_id}.py"
-    atomic_write_bytes(py_path, data)
+    if not (py_path.is_file() and py_path.read_bytes() == data):
+        atomic_write_bytes(py_path, data)
     atomic_write_bytes(rules_dir / f"{rule_id}.toml", dumps_toml(full).encode("utf-8"))
     return py_path

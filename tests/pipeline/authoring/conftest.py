@@ -1,4 +1,5 @@
-"""Fixtures of the authoring tests: the Ollama stub, tiny contexts, a MiniLM index built once."""
+"""Fixtures of the authoring tests: the Ollama stub, tiny contexts, a MiniLM index built once,
+a temporary approval-keys directory (autouse)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.pipeline.authoring.approval_keys import _session_keys_dir, keys_dir  # noqa: F401
 from tests.pipeline.authoring.ollama_stub import OllamaStub
 
 REPO = Path(__file__).resolve().parents[3]
@@ -65,3 +67,36 @@ def workspace(tmp_path, shipped_rules_copy, mini_world) -> Path:
     (ws / "data" / "worlds").mkdir(parents=True)
     (ws / "data" / "worlds" / "mini").symlink_to(mini_world, target_is_directory=True)
     return ws
+
+
+RULE = "The vehicle must stay on the drivable area."
+
+
+@pytest.fixture(scope="module")
+def pending_template(tmp_path_factory, shipped_rules_copy, mini_world):
+    """A workspace holding one pending candidate (GOOD_RULE), generated once per module; tests
+    get copies through ``pending``."""
+    from typer.testing import CliRunner
+
+    from pipeline.cli.rules import app
+
+    ws = tmp_path_factory.mktemp("pending") / "ws"
+    shutil.copytree(shipped_rules_copy, ws / "rules")
+    (ws / "data" / "worlds").mkdir(parents=True)
+    (ws / "data" / "worlds" / "mini").symlink_to(mini_world, target_is_directory=True)
+    with OllamaStub(script=fenced(GOOD_RULE)) as s:
+        r = CliRunner().invoke(app, ["generate", RULE, "--workspace", str(ws), "--host", s.url,
+                                     "--embedder", "hashing", "--timeout", "30", "--quiet"],
+                               catch_exceptions=False)
+    assert r.exit_code == 0, r.output
+    return ws
+
+
+@pytest.fixture
+def pending(workspace, pending_template) -> str:
+    """``workspace`` becomes a copy of the template; returns its pending candidate's id."""
+    from pipeline.authoring.candidates import CandidateStore
+
+    shutil.rmtree(workspace)
+    shutil.copytree(pending_template, workspace, symlinks=True)
+    return CandidateStore(workspace / "data" / "rule_candidates").ids()[-1]

@@ -74,6 +74,11 @@ def test_generate_review_approve_label(workspace, minilm_index):
     assert meta["provenance"]["source"] == "llm" and meta["provenance"]["approved_by"] == "alice"
     assert meta["provenance"]["candidate_id"] == cid and meta["provenance"]["model"] == "llama3.3"
     assert (workspace / "rules" / "stay_on_road.py").read_text() == GOOD_RULE
+    # Signed with the reviewer's key (created on this first approval, outside the workspace).
+    from pipeline.rulekit.trust import local_signer
+
+    assert meta["approval"]["key_id"] == local_signer(create=False).key_id
+    assert f"sha256 {meta['sha256']}" in r.output and f"rule text: {RULE}" in r.output
     assert store(workspace).load(cid).status == "approved"
     assert invoke("review", "--list", "--workspace", workspace).output == ""
 
@@ -185,27 +190,6 @@ def test_timeout_is_one_clear_error(workspace):
 def test_bad_dataroot_names_the_fix(workspace, stub, tmp_path):
     r = invoke(*generate_args(workspace, stub, "--dataroot", tmp_path / "nowhere"))
     assert r.exit_code == 1 and "--dataroot" in r.output and "v1.0-mini" in r.output
-
-
-@pytest.fixture(scope="module")
-def pending_template(tmp_path_factory, shipped_rules_copy, mini_world):
-    """A workspace holding one pending candidate, generated once; tests get copies."""
-    ws = tmp_path_factory.mktemp("pending") / "ws"
-    shutil.copytree(shipped_rules_copy, ws / "rules")
-    (ws / "data" / "worlds").mkdir(parents=True)
-    (ws / "data" / "worlds" / "mini").symlink_to(mini_world, target_is_directory=True)
-    with OllamaStub(script=fenced(GOOD_RULE)) as s:
-        r = invoke(*generate_args(ws, s, "--quiet"))
-    assert r.exit_code == 0, r.output
-    return ws
-
-
-@pytest.fixture
-def pending(workspace, pending_template) -> str:
-    """``workspace`` becomes a copy of the template; returns its pending candidate's id."""
-    shutil.rmtree(workspace)
-    shutil.copytree(pending_template, workspace, symlinks=True)
-    return store(workspace).ids()[-1]
 
 
 def test_reject_with_reason(workspace, pending):

@@ -39,7 +39,22 @@ def test_tampered_rule_is_not_an_example(tmp_path, shipped_rules_copy):
     (rules / "drivable_area.py").write_text("# edited after approval\n" + (rules / "drivable_area.py").read_text())
     c = build_corpus(rules)
     assert "rule:drivable_area" not in c.by_id()
-    assert any("drivable_area.py: sha256 does not match" in s for s in c.skipped)
+    assert any("drivable_area.py: not an approved rule" in s and "hash mismatch" in s for s in c.skipped)
+
+
+def test_hand_rehashed_rule_is_not_an_example(tmp_path, shipped_rules_copy):
+    # Re-hashing the .py into its .toml by hand is an edit, not an approval: no example.
+    import hashlib
+
+    rules = tmp_path / "rules"
+    shutil.copytree(shipped_rules_copy, rules)
+    py, toml = rules / "drivable_area.py", rules / "drivable_area.toml"
+    old = hashlib.sha256(py.read_bytes()).hexdigest()
+    py.write_text("# edited after approval\n" + py.read_text())
+    toml.write_text(toml.read_text().replace(old, hashlib.sha256(py.read_bytes()).hexdigest()))
+    c = build_corpus(rules)
+    assert "rule:drivable_area" not in c.by_id()
+    assert any("drivable_area.py: not an approved rule" in s for s in c.skipped)
 
 
 def test_index_persists_and_rebuilds_on_change(tmp_path, shipped_rules_copy):

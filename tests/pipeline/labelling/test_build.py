@@ -19,7 +19,7 @@ from pipeline.labelling.anchors import closest_anchor
 from pipeline.labelling.job import BuildConfig, build
 from pipeline.labelling.manifest import BuildError
 from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION, LABELS_SCHEMA, SAMPLES_SCHEMA
-from pipeline.rulekit.loader import DEFAULT_RULES_DIR, sha256_file
+from pipeline.rulekit.loader import DEFAULT_RULES_DIR
 
 LIMIT = 12  # tokens per split in the quick builds
 CHUNK = 4
@@ -159,12 +159,16 @@ def test_changed_rule_relabels_only_that_rule(mini_world, tmp_path, monkeypatch)
     shutil.copytree(DEFAULT_RULES_DIR, rules)
     out = tmp_path / "out"
     first = build(_cfg(mini_world, out, rules_dir=str(rules)))
-    # Re-approve a modified red_light (new content, new pinned hash).
+    # Re-approve a modified red_light (new content, new pinned hash, a signed approval: a hand
+    # re-hash of the .toml is refused by the loader).
+    from pipeline.rulekit.loader import read_meta, write_rule
+
+    monkeypatch.setenv("SHIFT_KEYS_DIR", str(tmp_path / "keys"))
     py = rules / "red_light.py"
     py.write_text(py.read_text() + "\n# reviewed again\n")
-    toml = rules / "red_light.toml"
-    old_sha = [ln for ln in toml.read_text().splitlines() if ln.startswith("sha256")][0]
-    toml.write_text(toml.read_text().replace(old_sha, f'sha256 = "{sha256_file(py)}"'))
+    meta = read_meta(rules / "red_light.toml")
+    write_rule(rules, "red_light", py.read_bytes(),
+               {"text": meta["text"], "rule_set": meta["rule_set"], "provenance": meta["provenance"]})
     specs = []
     real = job.run_chunk
     monkeypatch.setattr(job, "run_chunk", lambda spec: (specs.append(spec), real(spec))[1])

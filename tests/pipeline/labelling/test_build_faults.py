@@ -69,3 +69,41 @@ def test_max_rule_failures_is_a_fraction(mini_world, tmp_path):
                       max_rule_failures=1.5)
     with pytest.raises(BuildError, match="--max-rule-failures"):
         build(cfg)
+
+
+def _rules_with(tmp_path, monkeypatch, rule_id: str, code: str) -> Path:
+    """The shipped rules plus one more, approved (signed) with a throw-away key."""
+    import shutil
+
+    from pipeline.rulekit.loader import DEFAULT_RULES_DIR, write_rule
+
+    monkeypatch.setenv("SHIFT_KEYS_DIR", str(tmp_path / "keys"))
+    rules = tmp_path / "rules"
+    shutil.copytree(DEFAULT_RULES_DIR, rules)
+    write_rule(rules, rule_id, code, {"text": "test rule", "rule_set": "stop",
+                                      "provenance": {"source": "hand-written", "author": "test",
+                                                     "approved_by": "test"}})
+    return rules
+
+
+RAISES_ALWAYS = "import numpy as np\n\ndef check(ctx):\n    raise ValueError('no stop line here')\n"
+
+
+def test_a_rule_that_fails_everywhere_stops_the_build_and_publishes_nothing(mini_world, tmp_path, monkeypatch):
+    rules = _rules_with(tmp_path, monkeypatch, "always_fails", RAISES_ALWAYS)
+    out = tmp_path / "o"
+    res = _invoke(mini_world, out, "--workers", "0", "--rules-dir", str(rules))
+    assert res.exit_code == 2, res.output
+    text = " ".join(res.output.split())
+    assert "rule always_fails failed on" in text and "ValueError: no stop line here" in text
+    assert "--max-rule-failures" in text and "Traceback" not in text
+    assert not list(out.glob("ds-*")), "a dataset with a rule that is mostly holes was published"
+    # Accepting the gaps explicitly publishes, and the failures are on record, per rule.
+    res = _invoke(mini_world, out, "--workers", "0", "--rules-dir", str(rules), "--max-rule-failures", "1")
+    assert res.exit_code == 0, res.output
+    [ds] = out.glob("ds-*")
+    m = json.loads((ds / "manifest.json").read_text())
+    n = sum(m["counts"]["samples"].values())
+    assert m["counts"]["failures_by_rule"]["always_fails"] == n
+    assert m["counts"]["failures_by_rule"]["drivable_area"] == 0
+    assert m["counts"]["label_rows"]["always_fails"] == 0
