@@ -25,7 +25,7 @@ def build(
     version: str = typer.Option("v1.0-mini", "--version", help="Devkit version: v1.0-mini (splits mini_train, mini_val) or v1.0-trainval (train, train_val, val)."),
     out: Path = typer.Option(Path("data/artifacts"), "--out", help="Output root; the dataset lands in OUT/ds-<hash>/ and the reusable cache in OUT/cache/."),
     rules: str = typer.Option(None, "--rules", help="Comma-separated rule ids (default: every approved rule in --rules-dir)."),
-    rules_dir: Path = typer.Option(Path("rules"), "--rules-dir", help="Directory of approved, hash-pinned rules."),
+    rules_dir: Path = typer.Option(None, "--rules-dir", help="Directory of approved rules (default: $SHIFT_WORKSPACE/rules, else ./rules when it exists, else the shipped rules)."),
     raster: str = typer.Option("cpu", "--raster", help="Raster preset: paper (480 px, 0.1 m/px), cpu (96 px, 0.5 m/px) or test (32 px, 1.5 m/px); all cover 39 m ahead, 9 behind, 24 each side."),
     renderer: str = typer.Option("fast", "--renderer", help="Who draws the rasters: fast (our re-implementation, pixel-identical to the devkit on the tested samples, ~10x faster) or devkit (its InputRepresentation). Part of the dataset hash."),
     anchors_k: int = typer.Option(415, "--anchors-k", help="Number of anchors K of the CoverNet set cover (epsilon is bisected to give exactly K)."),
@@ -46,14 +46,14 @@ def build(
     resumes: finished chunks are reused from OUT/cache/, and a changed rule re-labels only that
     rule. Prints the dataset directory at the end.
     """
-    from pipeline.labelling.job import BuildConfig
+    from pipeline.labelling.job import BuildConfig, default_rules_dir
     from pipeline.labelling.job import build as run_build
 
     cfg = BuildConfig(
         dataroot=str(dataroot),
         version=version,
         out=str(out),
-        rules_dir=str(rules_dir),
+        rules_dir=str(rules_dir if rules_dir is not None else default_rules_dir()),
         rules=tuple(r.strip() for r in rules.split(",") if r.strip()) if rules else None,
         raster=raster,
         renderer=renderer,

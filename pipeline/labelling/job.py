@@ -406,6 +406,18 @@ def warm_worker(spec: ChunkSpec, locations: tuple[str, ...] = ()) -> int:
 # ----------------------------------------------------------------------------- client side
 
 
+def default_rules_dir() -> Path:
+    """Where `shift-label build` finds rules without ``--rules-dir``: the workspace's
+    (``$SHIFT_WORKSPACE/rules``, else ``./rules`` when it exists), else the shipped rules, so the
+    command works from any directory."""
+    from pipeline.rulekit.loader import DEFAULT_RULES_DIR
+
+    ws = os.environ.get("SHIFT_WORKSPACE")
+    if ws:
+        return Path(ws) / "rules"
+    return Path("rules") if Path("rules").is_dir() else DEFAULT_RULES_DIR
+
+
 def _say(cfg: BuildConfig, msg: str) -> None:
     if not cfg.quiet:
         from rich.console import Console
@@ -426,6 +438,9 @@ def _validate_inputs(cfg: BuildConfig):
             f"{dataroot} has no {cfg.version}/ table directory (found: {', '.join(present) or 'none'}); "
             f"pass the --version that the dataroot holds"
         )
+    from pipeline.labelling.inputs import check_prediction_split
+
+    check_prediction_split(dataroot)
     try:
         get_preset(cfg.raster, cfg.renderer)
     except ValueError as exc:
@@ -772,8 +787,11 @@ def _build_locked(cfg: BuildConfig, validated, raster: RasterConfig, t_start: fl
     if not (base_dir / "base.json").exists():
         try:
             nusc, helper = load_devkit(str(dataroot), cfg.version)
-        except (AssertionError, FileNotFoundError, KeyError, json.JSONDecodeError) as exc:
-            raise BuildError(f"the devkit cannot load {cfg.version} from {dataroot}: {type(exc).__name__}: {exc}") from None
+        except (AssertionError, FileNotFoundError, KeyError, TypeError, AttributeError, ValueError,
+                UnicodeDecodeError) as exc:  # the devkit's way of saying a table is malformed
+            from pipeline.labelling.inputs import diagnose_tables
+
+            raise diagnose_tables(dataroot, cfg.version, exc) from None
         _build_base(cfg, nusc, helper, dataroot, base_dir, raster, timings)
         del nusc, helper
     else:
@@ -821,6 +839,10 @@ def _build_locked(cfg: BuildConfig, validated, raster: RasterConfig, t_start: fl
             except BuildError:
                 raise
             except Exception as exc:  # a whole task failed (per-sample errors never get here)
+                from pipeline.rulekit.mapindex import MapFileError
+
+                if isinstance(exc, MapFileError):  # an input problem: re-running would not help
+                    raise BuildError(str(exc)) from None
                 raise BuildError(
                     f"a labelling task failed ({format_exception(exc)}); finished chunks are kept in "
                     f"{base_dir}, re-run the same command to resume"

@@ -136,6 +136,10 @@ def map_index_from_geoms(location: str, layers: Mapping[str, Iterable[Mapping]])
     return MapIndex(location=location, layers=built)
 
 
+class MapFileError(ValueError):
+    """A map expansion file the devkit cannot use (wrong version, wrong shape, not JSON)."""
+
+
 _CACHE: dict[tuple[str, str], MapIndex] = {}
 _LOCK = threading.Lock()
 
@@ -152,7 +156,14 @@ def load_map_index(dataroot: str | Path, location: str) -> MapIndex:
     key = (str(path), f"{location}:{st.st_mtime_ns}:{st.st_size}")
     with _LOCK:
         if key not in _CACHE:
-            _CACHE[key] = build_map_index(NuScenesMap(dataroot=str(Path(dataroot).resolve()), map_name=location))
+            try:
+                nusc_map = NuScenesMap(dataroot=str(Path(dataroot).resolve()), map_name=location)
+            except Exception as exc:  # the devkit raises bare Exception / KeyError / JSON errors
+                raise MapFileError(
+                    f"map expansion file {path} cannot be read by the devkit ({type(exc).__name__}: "
+                    f"{str(exc).replace('(%s)', '').strip()}); it must be nuScenes map expansion v1.3: "
+                    "re-download it, or regenerate the world with `shift-label world`") from None
+            _CACHE[key] = build_map_index(nusc_map)
         return _CACHE[key]
 
 

@@ -107,3 +107,50 @@ def test_a_rule_that_fails_everywhere_stops_the_build_and_publishes_nothing(mini
     assert m["counts"]["failures_by_rule"]["always_fails"] == n
     assert m["counts"]["failures_by_rule"]["drivable_area"] == 0
     assert m["counts"]["label_rows"]["always_fails"] == 0
+
+
+def _corrupt_table(world: Path) -> None:
+    (world / "v1.0-mini" / "scene.json").write_bytes(b"\xff\xfe[not utf-8")
+
+
+def _wrong_shape_table(world: Path) -> None:
+    (world / "v1.0-mini" / "scene.json").write_text('{"a": 1}')
+
+
+def _wrong_shape_split(world: Path) -> None:
+    (world / "maps" / "prediction" / "prediction_scenes.json").write_text("[1, 2]")
+
+
+def _wrong_shape_map(world: Path) -> None:
+    for f in (world / "maps" / "expansion").glob("*.json"):
+        f.write_text('{"version": "1.3"}')
+
+
+def _outdated_map(world: Path) -> None:
+    for f in (world / "maps" / "expansion").glob("*.json"):
+        d = json.loads(f.read_text())
+        d["version"] = "1.0"
+        f.write_text(json.dumps(d))
+
+
+@pytest.mark.parametrize("corrupt, needles", [
+    (_corrupt_table, ["scene.json", "not UTF-8"]),
+    (_wrong_shape_table, ["scene.json", "wrong shape"]),
+    (_wrong_shape_split, ["prediction_scenes.json", "wrong shape"]),
+    (_wrong_shape_map, ["map expansion file", "canvas_edge", "v1.3"]),
+    (_outdated_map, ["map expansion file", "outdated map version", "v1.3"]),
+], ids=lambda x: getattr(x, "__name__", ""))
+def test_malformed_inputs_are_one_line_naming_the_file(mini_world, tmp_path, corrupt, needles):
+    import shutil
+
+    world = tmp_path / "world"
+    shutil.copytree(mini_world, world)
+    corrupt(world)
+    res = CliRunner().invoke(app, ["build", "--dataroot", str(world), "--version", "v1.0-mini", "--out",
+                                   str(tmp_path / "o"), "--raster", "test", "--limit", "16", "--anchors-k", "4",
+                                   "--workers", "0", "--quiet"])
+    text = " ".join(res.output.split())
+    assert res.exit_code == 2, res.output
+    assert all(n in text for n in needles), text
+    assert "Traceback" not in text and "re-run the same command to resume" not in text
+    assert not list((tmp_path / "o").glob("ds-*"))
