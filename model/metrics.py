@@ -152,11 +152,24 @@ class Rank(_Mean):
 
 
 class ECE:
-    """Expected calibration error of the top-1 prediction, `n_bins` equal-width bins on [0, 1].
+    """Expected calibration error of the top-1 prediction (Guo et al. 2017, "On calibration of
+    modern neural networks", ICML, Sec. 2), ``n_bins`` = M = 15 equal-width bins.
 
-    ECE = Σ_b (n_b / N) |acc_b − conf_b|, conf = max_k p_k, acc = 1[argmax = y*], empty bins
-    skipped (robustness_metrics' definition, used by the SHIFT predecessor). Bin b holds
-    conf ∈ (b/n, (b+1)/n]; conf = 0 falls into bin 0.
+    ECE = Σ_m (|B_m| / N) |acc(B_m) − conf(B_m)|, conf = max_k p_k, acc = 1[argmax = y*] (ties to
+    the lower anchor index), empty bins skipped. Bin m (0-based) holds conf ∈ (m/M, (m+1)/M],
+    right-closed: Guo et al.'s I_m, as in the authors' code (gpleiss/temperature_scaling
+    ``_ECELoss``: ``conf > lower & conf <= upper``) and torchmetrics <= 0.10
+    (``bucketize(conf, edges, right=False)``). The edges are the floating-point numbers nearest
+    to m/M in the confidence's dtype (float32 or float64; m/M computed in float64, then rounded),
+    and the confidence is compared in its own dtype, so a confidence that *is* an edge (0.2,
+    0.6, 1/15 as written) goes to the lower bin for every edge; ``conf = 1.0`` to the last bin;
+    ``conf = 0`` (impossible for a top-1 probability; the reference drops it) to the first;
+    anything above 1 (rounding) to the last. The authors' float32 ``torch.linspace(0, 1, 16)``
+    edges differ from m/M by one ulp at m = 3, 6, ..., 10, so their code puts e.g. a float32 0.6
+    in bin 9 where this one (and the definition) says 8; no other confidence bins differently.
+    Not the current torchmetrics (>= 0.11: ``right=True``, left-closed bins with p = 1 in an
+    extra bin) nor robustness_metrics (floor binning, left-closed). The per-bin sums are
+    accumulated in float64, so streaming updates and one big update agree.
     """
 
     def __init__(self, n_bins: int = 15) -> None:
@@ -169,16 +182,23 @@ class ECE:
         self.acc_sum = np.zeros(self.n_bins, dtype=np.float64)
 
     @staticmethod
+    def bin_edges(n_bins: int, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:
+        """The M + 1 bin edges m/M, computed in float64 and rounded to ``dtype``."""
+        return (torch.arange(n_bins + 1, dtype=torch.float64) / n_bins).to(device=device, dtype=dtype)
+
+    @staticmethod
     def bin_index(conf: torch.Tensor, n_bins: int) -> torch.Tensor:
-        return (torch.ceil(conf * n_bins).long() - 1).clamp(0, n_bins - 1)
+        """0-based bin of each confidence: m with e_m < conf <= e_{m+1} (in conf's dtype), clamped."""
+        c = conf if conf.dtype in (torch.float32, torch.float64) else conf.float()
+        edges = ECE.bin_edges(n_bins, c.dtype, c.device)
+        return (torch.bucketize(c, edges, right=False) - 1).clamp(0, n_bins - 1)
 
     def update(self, probs: torch.Tensor, gt_class: torch.Tensor) -> None:
-        p = probs.to(torch.float64)
-        conf = p.amax(1)
-        acc = (sort_modes(p, 1).squeeze(1) == gt_class.long()).to(torch.float64)
+        conf = probs.amax(1)
+        acc = (sort_modes(probs, 1).squeeze(1) == gt_class.long()).to(torch.float64)
         b = self.bin_index(conf, self.n_bins)
         self.count += torch.bincount(b, minlength=self.n_bins).cpu().numpy()
-        self.conf_sum += torch.bincount(b, weights=conf, minlength=self.n_bins).cpu().numpy()
+        self.conf_sum += torch.bincount(b, weights=conf.to(torch.float64), minlength=self.n_bins).cpu().numpy()
         self.acc_sum += torch.bincount(b, weights=acc, minlength=self.n_bins).cpu().numpy()
 
     def reliability(self) -> dict[str, np.ndarray]:

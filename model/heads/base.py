@@ -8,6 +8,12 @@ tasks:
 * ``task="multilabel"``: K independent Bernoulli probabilities "anchor k complies with the
   rule(s)" (stage 1; the loss is ``model.losses.rule_bce``); ``sigmoid(logits) == probs``.
 
+Evaluation: ``head.predict(h, *, task, num_samples=None, seed=None) -> Prediction``
+(``model/heads/predictive.py``): the typed prediction with the entropy decomposition
+(``total``, ``aleatoric``, ``mutual_information``) and the GP variance, seeded and independent of
+the batch; the evaluation-mode ``forward`` is ``predict(...).to_model_output()`` with the head's
+``eval_seed``. The training-mode forward is unchanged.
+
 GP heads keep a Laplace precision matrix. ``reset_precision()`` (call at the start of every
 epoch) and ``update_precision(h, probs)`` are no-ops for heads without one.
 """
@@ -50,6 +56,11 @@ class Head(nn.Module):
     num_classes: int
 
     def forward(self, h: torch.Tensor, task: Task = "multiclass") -> ModelOutput:  # pragma: no cover
+        raise NotImplementedError
+
+    def predict(self, h: torch.Tensor, *, task: Task = "multiclass", num_samples: int | None = None,
+                seed: int | torch.Generator | None = None):  # pragma: no cover  -> Prediction
+        """Evaluation-time prediction (see the module docstring)."""
         raise NotImplementedError
 
     def reset_precision(self) -> None:

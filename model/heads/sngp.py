@@ -13,15 +13,26 @@ Evaluation mode, with ``sigma^2(x) = phi^T Sigma phi`` the GP variance (see ``gp
     ``predictive="mc"``: ``probs = (1/S) sum_s softmax(f_s / T)``, ``f_s ~ N(mu, sigma^2 I)``,
         ``logits = log probs``;
     ``predictive="map"``: ``logits = mu / T`` (ignores the covariance).
-Outputs: ``epistemic = sigma^2(x)`` (GP variance); ``aleatoric`` = entropy of
-``softmax(mu / T)`` for mean-field/MAP, the expected entropy ``(1/S) sum_s H[softmax(f_s/T)]``
-for MC; ``details`` adds ``gp_variance``, ``predictive_entropy`` and (MC) ``mutual_information``
-``= H[p] - E_s H[p_s]``.
+Outputs: ``epistemic = sigma^2(x)`` (GP variance); the entropy decomposition (Depeweg et al.
+2018, "Decomposition of uncertainty in Bayesian deep learning"; the SNGP likelihood is
+``softmax(f / T)`` itself, no label noise) by seeded common-random-number MC over the GP draws
+``f_s ~ N(mu, sigma^2 I)``, ``s < S = mc_samples`` (``predictive.gp_softmax_mc``):
+``aleatoric = (1/S) sum_s H[softmax(f_s / T)]`` (expected entropy), ``details``:
+``predictive_entropy = total = H[(1/S) sum_s softmax(f_s / T)]``, ``mutual_information =
+total - aleatoric``, ``gp_variance``. The probabilities follow ``predictive`` (for ``"mc"`` the
+same draws). Earlier versions reported the MAP entropy ``H[softmax(mu / T)]`` as aleatoric for
+mean-field/MAP, which ignores the GP draws.
 
 Multilabel (stage 1): independent Bernoullis ``q_k = sigmoid(mu_k)`` in training and
 ``sigmoid(mu_k / sqrt(1 + lambda sigma^2) / T)`` (mean field; the classic probit approximation
 of ``E[sigmoid(f_k)]``) at evaluation, also with ``predictive="mc"`` (a per-anchor marginal needs
-no joint samples). The precision weights use ``q(1-q)``.
+no joint samples). The precision weights use ``q(1-q)``. Its decomposition is per anchor,
+``E_f H_b[sigmoid(f_k / T)]`` and ``H_b[E_f sigmoid(f_k / T)]`` averaged over anchors, by
+deterministic quantile quadrature (``mc_samples`` nodes).
+
+:meth:`SNGPHead.predict` (``num_samples``, ``seed``) returns the typed
+:class:`~model.heads.predictive.Prediction`; the evaluation-mode forward is
+``predict(h, seed=self.eval_seed).to_model_output()``.
 """
 
 from __future__ import annotations
@@ -43,6 +54,7 @@ from model.heads.base import (
     register_head,
 )
 from model.heads.gp import RandomFeatureGP
+from model.heads.predictive import Prediction, gp_sigmoid_quadrature, gp_softmax_mc, mc_noise
 
 
 @register_head("sngp")
@@ -50,7 +62,7 @@ class SNGPHead(GPHead):
     """Args: ``num_features`` D (1024), ``lengthscale``, ``normalize_input``, ``scale_features``,
     ``rff_init``, ``ridge``, ``precision_weight``, ``auto_update_precision`` (see ``gp.py``),
     ``mean_field_factor`` (pi/8), ``predictive`` ("mean_field" | "mc" | "map"), ``mc_samples``,
-    ``temperature`` (test time)."""
+    ``temperature`` (test time), ``eval_seed`` (0, the MC seed of the evaluation forward)."""
 
     def __init__(
         self,
@@ -61,6 +73,7 @@ class SNGPHead(GPHead):
         predictive: Literal["mean_field", "mc", "map"] = "mean_field",
         mc_samples: int = 1000,
         temperature: float = 1.0,
+        eval_seed: int = 0,
         **gp_kwargs,
     ):
         super().__init__()
@@ -70,38 +83,54 @@ class SNGPHead(GPHead):
         self.gp_layer = RandomFeatureGP(in_dim, num_classes, **gp_kwargs)
         self.mean_field_factor, self.predictive = mean_field_factor, predictive
         self.mc_samples, self.temperature = mc_samples, temperature
+        self.eval_seed = eval_seed
+
+    def predict(self, h: torch.Tensor, *, task: Task = "multiclass", num_samples: int | None = None,
+                seed: int | torch.Generator | None = None, **_) -> Prediction:
+        """Evaluation-time prediction (never updates the precision): probabilities per
+        ``predictive``; the decomposition from S = ``num_samples`` (default ``mc_samples``) GP
+        draws drawn from ``seed`` (default ``eval_seed``), shared by the batch."""
+        check_task(task)
+        s = int(num_samples or self.mc_samples)
+        seed = self.eval_seed if seed is None else seed
+        with torch.autocast(h.device.type, enabled=False):
+            w = self.gp_layer.beta.weight
+            dt = torch.float64 if w.dtype == torch.float64 else torch.float32
+            phi, mu = self.gp_layer(h.to(w.dtype))  # AMP features are evaluated at full precision
+            var = self.gp_layer.variance(phi)
+            mu, var = mu.to(dt), var.to(dt)
+            t = self.temperature
+            mu_t, g = mu / t, var.sqrt() / t
+            mf = mu / torch.sqrt(1.0 + self.mean_field_factor * var)[:, None] / t
+            if task == "multiclass":
+                noise = mc_noise(seed, s, self.num_classes, 0, mu.device, dt)
+                p_mc, total, ale = gp_softmax_mc(mu_t, g, noise)
+                if self.predictive == "mc":
+                    probs = p_mc
+                    logits = torch.log(p_mc.clamp_min(torch.finfo(dt).tiny))
+                else:
+                    logits = mu_t if self.predictive == "map" else mf
+                    probs = torch.softmax(logits, -1)
+            else:
+                _, total, ale = gp_sigmoid_quadrature(mu_t, g, s)
+                logits = mu_t if self.predictive == "map" else mf
+                probs = torch.sigmoid(logits)
+        return Prediction(probs=probs, logits=logits, mean_logits=mu_t, total=total, aleatoric=ale,
+                          mutual_information=(total - ale).clamp_min(0.0), epistemic=var, gp_variance=var,
+                          task=task, estimator=self.predictive, num_samples=s, gp_samples=s,
+                          seed=seed if isinstance(seed, int) else None)
 
     def forward(self, h: torch.Tensor, task: Task = "multiclass") -> ModelOutput:
         check_task(task)
+        if not self.training:
+            return self.predict(h, task=task).to_model_output()
         phi, mu = self.gp_layer(h)
-        if self.training:
-            if self.gp_layer.auto_update_precision:
-                self.gp_layer.update_precision(phi.detach(), map_probs(mu.detach(), task), task)
-            return self._output(mu, task, torch.zeros_like(mu[:, 0]))
-        var = self.gp_layer.variance(phi)
-        t = self.temperature
-        if self.predictive == "mc" and task == "multiclass":
-            f = mu + var.sqrt()[:, None] * torch.randn((self.mc_samples, *mu.shape), dtype=mu.dtype, device=mu.device)
-            log_ps = F.log_softmax(f / t, -1)
-            log_p = torch.logsumexp(log_ps, 0) - math.log(self.mc_samples)
-            exp_ent = entropy(log_ps).mean(0)
-            pred_ent = entropy(log_p)
-            details = {"gp_variance": var, "predictive_entropy": pred_ent, "mutual_information": pred_ent - exp_ent}
-            return ModelOutput(log_p, log_p.exp(), var, exp_ent, details)
-        if self.predictive == "map":
-            logits = mu / t
-        else:
-            # mean field (also used for multilabel with predictive="mc": the per-anchor
-            # Bernoulli marginal needs no joint samples and the probit approximation is standard)
-            logits = mu / torch.sqrt(1.0 + self.mean_field_factor * var)[:, None] / t
-        return self._output(logits, task, var, mu / t)
-
-    @staticmethod
-    def _output(logits: torch.Tensor, task: str, var: torch.Tensor, map_logits: torch.Tensor | None = None) -> ModelOutput:
-        map_logits = logits if map_logits is None else map_logits
+        if self.gp_layer.auto_update_precision:
+            self.gp_layer.update_precision(phi.detach(), map_probs(mu.detach(), task), task)
+        zeros = torch.zeros_like(mu[:, 0])
         if task == "multiclass":
-            log_p = F.log_softmax(logits, -1)
-            ale = entropy(F.log_softmax(map_logits, -1))
-            return ModelOutput(logits, log_p.exp(), var, ale, {"gp_variance": var, "predictive_entropy": entropy(log_p)})
-        ale = binary_entropy(F.logsigmoid(map_logits), F.logsigmoid(-map_logits)).mean(-1)
-        return ModelOutput(logits, torch.sigmoid(logits), var, ale, {"gp_variance": var})
+            log_p = F.log_softmax(mu, -1)
+            ent = entropy(log_p)
+            return ModelOutput(mu, log_p.exp(), zeros, ent, {"gp_variance": zeros, "predictive_entropy": ent})
+        ale = binary_entropy(F.logsigmoid(mu), F.logsigmoid(-mu)).mean(-1)
+        return ModelOutput(mu, torch.sigmoid(mu), zeros, ale, {"gp_variance": zeros})

@@ -3,6 +3,9 @@
 * multiclass: ``probs = softmax(logits)``; ``epistemic = 0`` (a deterministic network has no
   parameter uncertainty); ``aleatoric = H[p]`` (predictive entropy, nats).
 * multilabel: ``probs = sigmoid(logits)`` per anchor; ``aleatoric`` = mean Bernoulli entropy.
+
+:meth:`SoftmaxHead.predict` returns the same as a typed :class:`~model.heads.predictive.Prediction`
+(``total = aleatoric``, ``mutual_information = 0``; deterministic, ``seed`` is accepted and unused).
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ from torch import nn
 
 from model.api import ModelOutput
 from model.heads.base import Head, Task, binary_entropy, check_task, entropy, register_head
+from model.heads.predictive import Prediction
 
 
 @register_head("softmax")
@@ -31,3 +35,12 @@ class SoftmaxHead(Head):
             return ModelOutput(logits, log_p.exp(), zeros, entropy(log_p), {"predictive_entropy": entropy(log_p)})
         log_q, log_1mq = F.logsigmoid(logits), F.logsigmoid(-logits)
         return ModelOutput(logits, log_q.exp(), zeros, binary_entropy(log_q, log_1mq).mean(-1))
+
+    def predict(self, h: torch.Tensor, *, task: Task = "multiclass", num_samples: int | None = None,
+                seed: int | torch.Generator | None = None, **_) -> Prediction:
+        """Deterministic: the forward pass as a :class:`Prediction` (no epistemic part)."""
+        out = self.forward(h, task)
+        zeros = out.epistemic
+        return Prediction(probs=out.probs, logits=out.logits, mean_logits=out.logits, total=out.aleatoric,
+                          aleatoric=out.aleatoric, mutual_information=zeros, epistemic=zeros, task=task,
+                          estimator="exact", num_samples=0, gp_samples=0, seed=seed if isinstance(seed, int) else None)

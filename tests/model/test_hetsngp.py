@@ -1,4 +1,6 @@
-"""HetSNGP head: MC predictive vs quadrature, edward2 variance mixing, fresh noise, size."""
+"""HetSNGP head: MC predictive vs quadrature, edward2 variance mixing, fresh noise, size.
+(The uncertainty decomposition: test_decomposition.py; seeding and batch invariance of the
+evaluation MC: test_mc_estimator.py.)"""
 
 
 import numpy as np
@@ -70,37 +72,54 @@ def test_mc_predictive_converges_like_one_over_sqrt_S(task):
         ref = _gauss_expect_sigmoid(mu, np.einsum("bkk->bk", cov), tau)
     errs = {}
     for S in (16, 256, 4096):
-        torch.manual_seed(S)
-        out = head(h, task=task, num_samples=S)
-        got = _np(out.probs[:, 0] if task == "multiclass" else out.probs)
-        errs[S] = np.sqrt(np.mean((got - ref) ** 2))
+        # the evaluation noise is shared by the batch (common random numbers): one seed's errors
+        # are correlated across inputs, so the RMS error is taken over inputs and 6 seeds
+        e = []
+        for seed in range(6):
+            out = head.predict(h, task=task, num_samples=S, seed=seed, estimator="plain", gp_samples=2)
+            got = _np(out.probs[:, 0] if task == "multiclass" else out.probs)
+            e.append((got - ref) ** 2)
+        errs[S] = np.sqrt(np.mean(e))
     # 16x more samples -> 4x smaller RMS error; allow a factor-2 slack either way
     assert 2.0 < errs[16] / errs[256] < 8.0, errs
     assert 2.0 < errs[256] / errs[4096] < 8.0, errs
     assert errs[4096] < 0.01
+    if task == "multilabel":  # the default multilabel estimator: quadrature, error << MC's
+        got = _np(head.predict(h, task=task, num_samples=1000).probs)
+        assert np.sqrt(np.mean((got - ref) ** 2)) < 1e-3
 
 
 def test_logits_are_log_mean_probs_and_loss_is_minus_log_pbar():
     head = _trained_head(5, num_factors=3)
     h = torch.randn(4, 6, dtype=torch.float64)
-    torch.manual_seed(7)
-    out = head(h, num_samples=50)
-    torch.manual_seed(7)
-    _, mu, v, diag, _ = head.noise_parameters(h)
-    u = head.sample_utilities(mu, v, diag, 50) / head.temperature
-    pbar = torch.softmax(u, -1).mean(0)
+    out = head(h, num_samples=50)  # evaluation forward = predict(seed=eval_seed)
+    pred = head.predict(h, num_samples=50, seed=head.eval_seed)
+    np.testing.assert_array_equal(_np(out.probs), _np(pred.probs))
+    # p_bar from the seed's noise: u_s = mu + V eps_R,s + sqrt(w_sngp s2) xi_s + sqrt(w_het) d zeta_s
+    from model.heads import mc_noise
+
+    nz = mc_noise(head.eval_seed, 50, 5, 3, dtype=torch.float64)
+    phi, mu, v, _, var = head.noise_parameters(h)
+    d = torch.nn.functional.softplus(head.diag(h)) + 1e-3
+    u = (mu[:, None] + torch.einsum("bkr,sr->bsk", v, nz.factor) + (0.1 * var).sqrt()[:, None, None] * nz.gp
+         + 0.2**0.5 * d[:, None] * nz.diag) / head.temperature
+    pbar = torch.softmax(u, -1).mean(1)
     np.testing.assert_allclose(_np(out.probs), _np(pbar), atol=1e-12)
     np.testing.assert_allclose(_np(torch.softmax(out.logits, -1)), _np(pbar), atol=1e-12)
     y = torch.tensor([0, 1, 2, 3])
     nll = torch.nn.functional.cross_entropy(out.logits, y)
     np.testing.assert_allclose(float(nll.detach()), float(-pbar[torch.arange(4), y].log().mean().detach()), atol=1e-12)
-    # uncertainty definitions
-    ps = torch.softmax(u, -1)
-    exp_ent = -(ps * ps.log()).sum(-1).mean(0)
-    np.testing.assert_allclose(_np(out.aleatoric), _np(exp_ent), atol=1e-10)
-    np.testing.assert_allclose(_np(out.details["mutual_information"]),
-                               _np(-(pbar * pbar.log()).sum(-1) - exp_ent), atol=1e-10)
     np.testing.assert_allclose(_np(out.epistemic), _np(head.gp.variance(head.gp.features(h))), atol=1e-12)
+    np.testing.assert_allclose(_np(out.details["mutual_information"]), _np(pred.total - pred.aleatoric), atol=1e-12)
+    # training forward: -log p_bar of fresh joint samples, aleatoric = H[p_bar] (no GP draws)
+    head.train()
+    torch.manual_seed(7)
+    tr = head(h, num_samples=50)
+    torch.manual_seed(7)
+    _, mu, v, diag, _ = head.noise_parameters(h)
+    pb = torch.softmax(head.sample_utilities(mu, v, diag, 50) / head.temperature, -1).mean(0)
+    np.testing.assert_allclose(_np(tr.probs), _np(pb), atol=1e-12)
+    np.testing.assert_allclose(_np(tr.aleatoric), _np(-(pb * pb.log()).sum(-1)), atol=1e-10)
 
 
 def test_noise_is_fresh_every_step_and_seeded():

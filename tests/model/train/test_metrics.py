@@ -109,6 +109,82 @@ def test_ece_bin_edges_are_right_closed():
     assert ECE.bin_index(conf, 15).tolist() == [0, 0, 1, 14]
 
 
+E15 = torch.tensor([m / 15 for m in range(16)])  # float32 edges nearest to m/15
+
+
+def _reference_ece(conf, correct, n_bins=15):
+    """Guo et al.'s binning written out as their code's loop (conf > lower & conf <= upper) with
+    the edges m/M rounded to conf's dtype; conf = 0 added to the first bin (their code drops it)."""
+    edges = torch.tensor([m / n_bins for m in range(n_bins + 1)], dtype=torch.float64).to(conf.dtype)
+    ece = 0.0
+    for i, (lo, hi) in enumerate(zip(edges[:-1], edges[1:], strict=True)):
+        inb = (conf > lo) & (conf <= hi)
+        if i == 0:
+            inb |= conf <= 0
+        if i == n_bins - 1:
+            inb |= conf > 1
+        if inb.any():
+            ece += float(inb.double().mean()) * abs(float(correct[inb].double().mean()) - float(conf[inb].double().mean()))
+    return ece
+
+
+def test_ece_confidences_on_edges_go_to_the_lower_bin():
+    up = lambda x: torch.nextafter(x, torch.tensor(2.0, dtype=x.dtype))  # noqa: E731
+    for edges in (E15, E15.double().new_tensor([m / 15 for m in range(16)])):  # float32, float64
+        # an edge itself -> the bin below it; the next float above -> the bin above
+        assert ECE.bin_index(edges[1:], 15).tolist() == list(range(15))
+        assert ECE.bin_index(up(edges[1:-1]), 15).tolist() == list(range(1, 15))
+    # 0 -> first bin, 1.0 (and rounding above 1) -> last, just above 0 -> first
+    assert ECE.bin_index(torch.tensor([0.0, 1.0, 1.0000001, 1e-9]), 15).tolist() == [0, 14, 14, 0]
+    # decimal edges as written go to the lower bin in either dtype (the old ceil(conf * 15) - 1
+    # in float64 put 0.2 in bin 3: ceil(3.0000000000000004) - 1)
+    for dt in (torch.float32, torch.float64):
+        assert ECE.bin_index(torch.tensor([0.2, 0.4, 0.6, 0.8, 1 / 3, 2 / 3], dtype=dt), 15).tolist() == [2, 5, 8, 11, 4, 9]
+    # the authors' float32 torch.linspace edges are one ulp off at m = 3, 6..10: e.g. 0.6
+    lin = torch.linspace(0, 1, 16)
+    assert lin[9] < torch.tensor(0.6) and int(torch.bucketize(torch.tensor(0.6), lin) - 1) == 9
+
+
+def test_ece_hand_computed_with_edge_confidences():
+    """K = 2 rows; top-1 confidences on edges and at 1.0 (values derived in the comments)."""
+    probs = torch.tensor([
+        [1.0, 0.0],  # conf 1.0, correct            -> bin 14
+        [1.0, 0.0],  # conf 1.0, wrong              -> bin 14
+        [0.6, 0.4],  # conf 0.6 = e_9               -> bin 8 (0.5333, 0.6], correct
+        [0.4, 0.6],  # conf 0.6, wrong              -> bin 8
+        [0.8, 0.2],  # conf 0.8 = e_12              -> bin 11 (0.7333, 0.8], correct
+    ])
+    gt = torch.tensor([0, 1, 0, 0, 0])
+    ece = ECE(15)
+    ece.update(probs, gt)
+    # bin 14: acc 1/2, conf 1 -> .5 x 2/5; bin 8: acc 1/2, conf .6 -> .1 x 2/5; bin 11: acc 1, conf .8 -> .2 x 1/5
+    c6, c8 = float(torch.tensor(0.6)), float(torch.tensor(0.8))  # float32 confidences, as binned
+    expected = 0.4 * 0.5 + 0.4 * abs(0.5 - c6) + 0.2 * abs(1 - c8)
+    assert value(ece) == pytest.approx(expected, abs=1e-12)
+    assert ece.reliability()["count"].tolist() == [0] * 8 + [2, 0, 0, 1, 0, 0, 2]
+    conf, pred = probs.max(1)
+    assert value(ece) == pytest.approx(_reference_ece(conf, (pred == gt).float()), abs=1e-7)
+
+
+def test_ece_matches_reference_loop_on_random_and_edge_confidences():
+    g = torch.Generator().manual_seed(0)
+    k = 5
+    logits = torch.randn(4000, k, generator=g) * 2
+    probs = torch.softmax(logits, -1)
+    # plant confidences exactly on every edge and at 1: top-1 = e_m, rest spread evenly
+    edge = E15[4:].double()  # >= 1/k so it is the top-1
+    planted = torch.cat([edge[:, None], ((1 - edge) / (k - 1))[:, None].expand(-1, k - 1)], 1)
+    probs = torch.cat([probs.double(), planted]).float()
+    gt = torch.randint(0, k, (len(probs),), generator=g)
+    ece = ECE(15)
+    for chunk in range(0, len(probs), 777):  # streaming
+        ece.update(probs[chunk:chunk + 777], gt[chunk:chunk + 777])
+    conf, pred = probs.max(1)
+    assert value(ece) == pytest.approx(_reference_ece(conf, (pred == gt).float()), abs=1e-6)
+    counts = torch.bincount(ECE.bin_index(conf, 15), minlength=15).tolist()
+    assert counts == ece.reliability()["count"].tolist()
+
+
 def test_rule_violation_top1_topk_mass():
     labels = torch.tensor([[[True, False, True], [True, True, False]]])  # [B=1, R=2, K=3]
     rv = RuleViolation(["drivable_area", "red_light"], k=2)
