@@ -39,14 +39,48 @@ OutOpt = typer.Option(..., "--out", "-o", help="Run directory to create (or resu
 ModelOpt = typer.Option("shift", "--model", "-m", help=f"One of: {', '.join(MODELS)}.")
 PresetOpt = typer.Option("cpu-small", "--preset", "-p", help="Preset name or a .toml path.")
 SetOpt = typer.Option(None, "--set", "-s", help="Override, repeatable: section.key=value (e.g. stage2.lr=0.01).")
-SeedOpt = typer.Option(None, "--seed", help="Random seed (run.seed).")
+
+
+def _at_least(low: int, flag: str):
+    """Typer callback: an integer flag below ``low`` is one line + exit 2 (not Click's usage box)."""
+
+    def check(value):
+        if value is not None and value < low:
+            _fail(f"{flag} must be >= {low}, got {value}")
+        return value
+
+    return check
+
+
+def _check_seeds(value: str) -> str:
+    text = (value or "").strip()
+    if text.lstrip("+-").isdigit() and "," not in text:
+        if int(text) < 1:
+            _fail(f"--seeds {value!r}: a count of seeds must be >= 1 (or pass a list, e.g. 0,1,2; the single seed 0 is 0,)")
+        return value
+    try:
+        seeds = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        _fail(f"--seeds {value!r}: expected a count (e.g. 3) or comma-separated integer seeds (e.g. 0,1,2)")
+    if not seeds:
+        _fail(f"--seeds {value!r}: no seed given; pass a count (e.g. 3) or seeds (e.g. 0,1,2)")
+    if min(seeds) < 0:
+        _fail(f"--seeds {value!r}: seeds must be >= 0")
+    if len(set(seeds)) != len(seeds):
+        _fail(f"--seeds {value!r}: a seed is repeated")
+    return value
+
+
+SeedOpt = typer.Option(None, "--seed", help="Random seed (run.seed, >= 0).", callback=_at_least(0, "--seed"))
 DeviceOpt = typer.Option(None, "--device", help="auto | cpu | cuda[:N] (run.device).")
 ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run from its last checkpoint.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 
 def _fail(msg: str) -> None:
-    err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True)
+    from rich.markup import escape  # messages hold [n, H, W, 3], [enforce fail ...]: not markup
+
+    err.print(f"[bold red]error:[/] {escape(msg)}", highlight=False, soft_wrap=True)
     raise typer.Exit(2)
 
 
@@ -54,10 +88,11 @@ def _known_errors() -> tuple[type[BaseException], ...]:
     from model.train import TrainingError
 
     errors: tuple[type[BaseException], ...] = (ConfigError, TrainingError, FileNotFoundError)
-    from model.data import ArtifactError  # manifest, schema version, unreadable files
+    from model.data import ArtifactError  # manifest, schema version, invalid or unreadable files
     from model.priors import PriorError  # missing, corrupt or mismatched priors
+    from model.runtime import WriteError  # disk full, read-only, a file where a folder should be
 
-    return (*errors, ArtifactError, PriorError)
+    return (*errors, ArtifactError, PriorError, WriteError)
 
 
 def _config(preset: str, sets: list[str] | None, *, artifacts: str | None = None, model: str | None = None,
@@ -76,7 +111,9 @@ def _config(preset: str, sets: list[str] | None, *, artifacts: str | None = None
         overrides.append(f"run.device={device}")
     if quiet:
         overrides.append("run.progress=false")
-    return load_config(preset, [*overrides, *(sets or [])])
+    from model.train import check_ranges  # negative epochs, batch size 0, lr <= 0, ...
+
+    return check_ranges(load_config(preset, [*overrides, *(sets or [])]))
 
 
 def _guard(fn):
@@ -88,6 +125,16 @@ def _guard(fn):
             return fn(*args, **kwargs)
         except _known_errors() as e:
             _fail(str(e) if not isinstance(e, FileNotFoundError) else f"file not found: {e.filename or e}")
+        except OSError as e:  # any other IO failure: one line, not a traceback
+            _fail(f"{e.filename or 'I/O'}: {e.strerror or e}; check the path, the free space and the permissions "
+                  "(finished files are intact: re-run the same command with --resume)")
+        except KeyboardInterrupt as e:  # Ctrl-C: what was kept and how to resume
+            msg = str(e) or ("stopped before an epoch finished; files already finished are kept: re-run the same "
+                             "command with --resume to continue")
+            from rich.markup import escape
+
+            err.print(f"[bold yellow]interrupted:[/] {escape(msg)}", highlight=False, soft_wrap=True)
+            raise typer.Exit(130) from None
 
     return wrapped
 
@@ -151,41 +198,62 @@ def run(
 def evaluate_cmd(
     run_dir: Path = typer.Argument(..., help="A run directory of `shift-train run` / `stage2`."),
     role: str = typer.Option(None, "--role", help="train | val | test (default eval.role = test)."),
-    figures: int = typer.Option(None, "--figures", help="Number of BEV figures (eval.n_qualitative)."),
+    figures: int = typer.Option(None, "--figures", help="Number of BEV figures (eval.n_qualitative, >= 0).",
+                                callback=_at_least(0, "--figures")),
     artifacts: str = typer.Option(None, "--artifacts", "-a", help="Use another artifact dir (same anchors)."),
     device: str = DeviceOpt,
+    eval_seed: int = typer.Option(0, "--seed", help="Evaluation seed of the Monte-Carlo passes (recorded as eval_seed).",
+                                  callback=_at_least(0, "--seed")),
+    batch_size: int = typer.Option(None, "--batch-size", help="Evaluation batch size (data.eval_batch_size); "
+                                   "the metrics do not depend on it.", callback=_at_least(1, "--batch-size")),
 ) -> None:
-    """Score a trained run: metrics.json, reliability diagram and BEV figures in RUN_DIR/eval/."""
+    """Score a trained run: metrics.json, per_sample.parquet, reliability diagram and BEV figures in RUN_DIR/eval/."""
     from model.evaluate import evaluate_run
 
-    _print_metrics(evaluate_run(run_dir, role=role, n_qualitative=figures, device=device, artifacts=artifacts))
+    _print_metrics(evaluate_run(run_dir, role=role, n_qualitative=figures, device=device, artifacts=artifacts,
+                                seed=eval_seed, batch_size=batch_size))
 
 
 @app.command()
 @_guard
 def experiment(
-    name: str = typer.Argument(..., help="full | reduced | geo | ablation (the paper's Tables I-IV)."),
+    name: str = typer.Argument(..., help="full | reduced | geo | ablation (the paper's Tables I-IV), or all (the four in turn, + OUT/index.md)."),
     artifacts: str = ArtifactsOpt,
     out: Path = typer.Option(Path("results"), "--out", "-o", help="Results root; writes OUT/NAME/."),
-    seeds: str = typer.Option("0,1,2,3,4", "--seeds", help="Comma-separated seeds, or a count (e.g. 3)."),
+    seeds: str = typer.Option("0,1,2,3,4", "--seeds", help="Comma-separated seeds (>= 0), or a count (e.g. 3).",
+                              callback=_check_seeds),
     preset: str = PresetOpt, sets: list[str] = SetOpt,
     rows: str = typer.Option(None, "--rows", help="Comma-separated row slugs or model names to run (default all)."),
     fresh: bool = typer.Option(False, "--fresh", help="Retrain even where finished runs exist."),
-    jobs: int = typer.Option(1, "--jobs", "-j", help="Runs trained in parallel processes (2 on a 2-core machine)."),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="Runs trained in parallel processes (>= 1; 2 on a 2-core machine).",
+                             callback=_at_least(1, "--jobs")),
+    eval_seed: int = typer.Option(0, "--eval-seed", help="Evaluation seed of every run's Monte-Carlo passes.",
+                                  callback=_at_least(0, "--eval-seed")),
     quiet: bool = QuietOpt,
 ) -> None:
-    """Run a named protocol over seeds and write OUT/NAME/table.md (mean ± std), like the paper."""
-    from model.experiments import run_experiment
+    """Run a named protocol over seeds and write OUT/NAME/table.md (mean ± std, paired differences vs SNGP_U
+    with 95 % intervals, rule violations, prior quality) and its figures, like the paper."""
+    from model.experiments import run_all, run_experiment
 
     seed_list = list(range(int(seeds))) if seeds.strip().isdigit() and "," not in seeds else \
         [int(s) for s in seeds.split(",") if s.strip()]
     extra = list(sets or []) + (["run.progress=false"] if quiet else [])
-    load_config(preset, extra)  # fail fast on a bad preset/override
+    from model.train import check_ranges
+
+    check_ranges(load_config(preset, extra))  # fail fast on a bad preset/override or an out-of-range value
     if not Path(artifacts).is_dir():
         raise ConfigError(f"artifact directory {artifacts!r} does not exist; build one with `shift-label build`")
+    log = lambda s: err.print(s, highlight=False, markup=False)  # noqa: E731
+    if name == "all":
+        if rows:
+            raise ConfigError("--rows selects rows of one experiment; drop it with `experiment all`")
+        index = run_all(artifacts, out=out, seeds=seed_list, preset=preset, overrides=extra, resume=not fresh,
+                        jobs=jobs, eval_seed=eval_seed, log=log)
+        sys.stdout.write(index.read_text())
+        return
     table = run_experiment(name, artifacts, out=out, seeds=seed_list, preset=preset, overrides=extra,
                            resume=not fresh, rows=rows.split(",") if rows else None, jobs=jobs,
-                           log=lambda s: err.print(s, highlight=False, markup=False))
+                           eval_seed=eval_seed, log=log)
     sys.stdout.write(table.read_text())
 
 

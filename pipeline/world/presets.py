@@ -2,8 +2,8 @@
 
 ``get_prediction_challenge_split`` keeps only scene names that appear in the devkit's hard-coded
 split lists, so every preset uses real names: ``mini`` the 10 v1.0-mini scenes, ``small`` a
-deterministic selection of about 100 trainval names covering all three prediction splits
-(``train`` = train[200:], ``train_val`` = train[:200], ``val``), ``full`` all 850 trainval names.
+deterministic selection of 154 trainval names covering all three prediction splits
+(64 ``train`` = train[200:], 18 ``train_val`` = train[:200], 72 ``val``: the test role), ``full`` all 850 trainval names.
 """
 
 from __future__ import annotations
@@ -85,7 +85,10 @@ def _trainval(
 
 PRESETS = {
     "mini": _mini,
-    "small": lambda: _trainval(64, 18, 18, "small", 5, 75.0),
+    # 72 test scenes (the devkit's `val` list, every other name): ~3.5k test samples, enough for
+    # the paired statistics of `shift-train experiment` to resolve a ~2 % difference in minADE_1
+    # (results/README.md); training and validation stay at 64 + 18 scenes.
+    "small": lambda: _trainval(64, 18, 72, "small", 5, 75.0),
     "full": lambda: _trainval(None, None, None, "full", 3, 70.0),
 }
 

@@ -74,3 +74,46 @@ def test_stage2_with_a_broken_prior(tiny_artifacts, tmp_path):
     res = runner.invoke(app, ["stage2", "-a", str(tiny_artifacts), "-o", str(tmp_path / "s2"),
                               "-m", "shift", "--prior", str(bad), *SETS])
     _one_line_error(res, "not valid JSON")
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["run", "--seed", "-1"], "--seed must be >= 0, got -1"),
+    (["run", "--set", "stage2.epochs=-3"], "stage2.epochs must be >= 1"),
+    (["run", "--set", "stage1.epochs=0"], "stage1.epochs must be >= 1"),
+    (["run", "--set", "data.batch_size=0"], "data.batch_size must be >= 1, got 0"),
+    (["run", "--set", "stage1.batch_size=-1"], "stage1.batch_size must be >= 0"),
+    (["run", "--set", "stage1.lr=0"], "stage1.lr must be > 0"),
+    (["run", "--set", "stage2.lr=-0.1"], "stage2.lr must be >= 0"),
+    (["run", "--set", "stage2.lr=nan"], "stage2.lr must be >= 0"),
+    (["run", "--set", "stage2.momentum=1.5"], "stage2.momentum must be in [0, 1)"),
+    (["run", "--set", "stage1.patience=0"], "stage1.patience must be >= 1"),
+    (["run", "--set", "data.fraction=0"], "data.fraction must be in (0, 1]"),
+    (["run", "--set", "data.num_workers=-1"], "data.num_workers must be >= 0"),
+    (["run", "--set", "model.rff_dim=0"], "model.rff_dim must be >= 1"),
+    (["run", "--set", "stage2.temperature=0"], "stage2.temperature must be > 0"),
+    (["run", "--set", "stage2.lr_by_fraction={\"0.5\"=-1.0}"], "stage2.lr_by_fraction.0.5 must be > 0"),
+    (["stage1", "--seed", "-5"], "--seed must be >= 0"),
+    (["evaluate", "RUN", "--figures", "-1"], "--figures must be >= 0, got -1"),
+    (["experiment", "full", "--jobs", "0"], "--jobs must be >= 1, got 0"),
+    (["experiment", "full", "--seeds", "0"], "a count of seeds must be >= 1"),
+    (["experiment", "full", "--seeds", "-1,2"], "seeds must be >= 0"),
+    (["experiment", "full", "--seeds", "1,1"], "a seed is repeated"),
+    (["experiment", "full", "--seeds", ","], "no seed given"),
+    (["experiment", "full", "--seeds", "x"], "expected a count"),
+    (["experiment", "full", "--set", "eval.n_qualitative=-1"], "eval.n_qualitative must be >= 0"),
+    (["experiment", "full", "--eval-seed", "-1"], "--eval-seed must be >= 0"),
+    (["evaluate", "RUN", "--seed", "-1"], "--seed must be >= 0"),
+    (["evaluate", "RUN", "--batch-size", "0"], "--batch-size must be >= 1, got 0"),
+])
+def test_numeric_flags_are_validated(tiny_artifacts, tmp_path, args, needle):
+    cmd, *rest = args
+    if cmd == "evaluate":
+        full = ["evaluate", str(tmp_path), *rest[1:]]
+    elif cmd == "experiment":
+        full = ["experiment", rest[0], "-a", str(tiny_artifacts), "-o", str(tmp_path / "x"), *rest[1:]]
+    else:
+        full = [cmd, "-a", str(tiny_artifacts), "-o", str(tmp_path / "r"), *rest]
+    res = runner.invoke(app, full)
+    _one_line_error(res, needle)
+    assert len(res.output.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists() and not (tmp_path / "x").exists()

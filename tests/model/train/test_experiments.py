@@ -16,12 +16,20 @@ def test_full_protocol_table(tiny_artifacts, tmp_path):
     text = table.read_text()
     lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
     header = lines[0]
-    for col in ("minADE₁", "minADE₅", "minFDE₁", "NLL", "ECE", "RNK", "RuleViol₁"):
+    for col in ("minADE₁", "minADE₅", "minFDE₁", "NLL raw", "NLL (T)", "ECE raw", "ECE (T)", "RNK", "RuleViol₁"):
         assert col in header
     labels = [r.label for r in PROTOCOLS["full"].rows]
     for label in labels:
         row = next(ln for ln in lines if ln.startswith(f"| {label} |"))
-        assert row.count("±") == 7
+        assert row.count("±") == 9
+    # paired differences vs SNGP_U for every other row, rule violations, prior quality, figures
+    assert "**Paired difference vs SNGP_U (without rules)**" in text
+    diff_rows = [ln for ln in text.split("**Paired difference", 1)[1].split("**Rule violations", 1)[0]
+                 .splitlines() if ln.startswith("| ") and not ln.startswith("| Model")]
+    assert [ln.split(" | ")[0][2:] for ln in diff_rows] == [x for x in labels if not x.startswith("SNGP_U")]
+    assert "where the rule is active" in text and "**Stage-1 prior on the validation rule labels**" in text
+    for f in ("paired_differences.png", "reliability.png", "stats.json"):
+        assert (tmp_path / "full" / f).exists()
     assert "over 1 seed(s)" in text and "| shift |" in text and "| covernet |" in text
     # stage-1 priors: sngp unified, hetsngp unified, hetsngp chained -> 3 per seed
     assert len(list((tmp_path / "priors").iterdir())) == 3

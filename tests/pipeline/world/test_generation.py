@@ -58,9 +58,9 @@ def test_presets_cover_the_prediction_splits():
 
     mini, small, full = get_preset("mini"), get_preset("small"), get_preset("full")
     assert mini.version == "v1.0-mini" and len(mini.scenes) == 10
-    assert {s.split for s in small.scenes} == {"train", "train_val", "val"} and 90 <= len(
+    assert {s.split for s in small.scenes} == {"train", "train_val", "val"} and 150 <= len(
         small.scenes
-    ) <= 110
+    ) <= 160
     assert len(full.scenes) == len(splits.train) + len(splits.val)
     for p in (small, full):
         for s in p.scenes:
