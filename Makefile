@@ -24,6 +24,7 @@ demo: $(STAMP)
 	$(BIN)/python -m pipeline.demo
 
 test: $(STAMP)
+	$(BIN)/ruff check pipeline model tests bench
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)

@@ -3,7 +3,7 @@
 world (`shift-label world --preset small`) -> summary read back through the devkit ->
 rule labels and artifacts (`shift-label build`) -> label statistics (`shift-label stats`) ->
 the paper's Table I protocol (`shift-train experiment full`: stage 1 rule priors, stage 2
-posteriors, evaluation) -> the results table.
+posteriors, evaluation) -> the results table (data/demo/full/table.md).
 
 Every step runs the same console script a user would type, so the demo exercises the shipped
 commands. Steps whose outputs exist are reused (the world by its side file, the build and the
@@ -25,9 +25,10 @@ BIN = Path(sys.executable).parent
 console = Console(stderr=True)
 
 PRESET = os.environ.get("SHIFT_DEMO_PRESET", "small")
-SEEDS = os.environ.get("SHIFT_DEMO_SEEDS", "3")
+SEEDS = os.environ.get("SHIFT_DEMO_SEEDS", "2")
 JOBS = os.environ.get("SHIFT_DEMO_JOBS", "2")
 WORLD = Path("data/worlds") / PRESET
+DEMO_OUT = "data/demo"
 VERSION = "v1.0-mini" if PRESET == "mini" else "v1.0-trainval"
 
 
@@ -59,8 +60,10 @@ def main() -> None:
                   "--out", "data/artifacts", "--raster", "cpu", capture=True).strip().splitlines()[-1]
     dataset = os.path.relpath(dataset)  # the run configs record it: relative to the checkout, portable
     run("shift-label", "stats", "--artifacts", dataset)
-    # The experiment prints its Markdown table (also written to results/full/table.md).
-    run("shift-train", "experiment", "full", "--artifacts", dataset, "--out", "results",
+    # The experiment prints its Markdown table (also written to data/demo/full/table.md). The
+    # committed tables under results/ come from `shift-train experiment all` with 5 seeds; the
+    # demo's own output goes to data/demo/ so it never overwrites them.
+    run("shift-train", "experiment", "full", "--artifacts", dataset, "--out", DEMO_OUT,
         "--seeds", SEEDS, "--jobs", JOBS, "--quiet")
     console.print(f"[bold green]demo finished in {(time.perf_counter() - t0) / 60:.1f} min[/]")
 

@@ -16,7 +16,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.authoring.static_check import Finding
-from pipeline.confine import ConfinementError, ExecLimits, Limits, RuleExecutor, RuleLoadError, RuleSource
+from pipeline.confine import (
+    ConfinementError,
+    ExecLimits,
+    Limits,
+    RuleExecutor,
+    RuleLoadError,
+    RuleSource,
+)
 
 
 @dataclass(frozen=True)

@@ -106,11 +106,18 @@ def generate(
         else:
             console.print(f"[yellow]attempt {n}: {len(bad)} problem(s)[/yellow]")
             for f in bad[:8]:
-                console.print(f"  - {f}", markup=False)
+                console.print(f"  - {escape_text(str(f), 2000)}", markup=False)
+
+    # The LLM's reply is untrusted text: streamed with every control/escape/bidi character
+    # escaped (a raw ESC[1A ESC[2K would hide lines from the person watching).
+    from rich.markup import escape as rich_escape
+
+    from pipeline.authoring.review import escape_source
+    from pipeline.confine import escape_text
 
     progress = Progress(
-        status=lambda m: console.print(f"[dim]> {m}[/dim]"),
-        token=None if quiet else (lambda t: console.print(t, end="", markup=False, highlight=False)),
+        status=lambda m: console.print(f"[dim]> {rich_escape(escape_text(m, 2000))}[/dim]"),
+        token=None if quiet else (lambda t: console.print(escape_source(t)[0], end="", markup=False, highlight=False)),
         attempt_done=on_attempt,
     )
     try:

@@ -18,7 +18,6 @@ Everything from step 5 on is untrusted: whatever it writes, the parent validates
 from __future__ import annotations
 
 import os
-import sys
 
 
 def _read_exact(fd: int, n: int) -> bytes:

@@ -13,8 +13,7 @@ import time
 import numpy as np
 import pytest
 
-from pipeline.confine import ExecLimits, RuleExecutor, RuleSource
-from pipeline.confine import wire
+from pipeline.confine import ExecLimits, RuleExecutor, RuleSource, wire
 from tests.pipeline.authoring.conftest import GOOD_RULE
 from tests.pipeline.authoring.tiny_ctx import tiny_context
 
