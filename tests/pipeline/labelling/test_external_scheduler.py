@@ -1,0 +1,35 @@
+"""`--scheduler`: a build on an external Dask scheduler labels exactly as the serial build, with
+the rules run confined inside that cluster's workers."""
+
+from __future__ import annotations
+
+import pyarrow.dataset as pads
+
+from pipeline.labelling.job import BuildConfig, build
+
+
+def _labels(ds) -> dict:
+    t = pads.dataset(ds / "labels", format="parquet", partitioning="hive").to_table()
+    return {(r["rule"], r["sample_idx"]): tuple(r["compliant"]) for r in t.to_pylist()}
+
+
+def test_external_scheduler_labels_like_the_serial_build(mini_world, tmp_path):
+    from dask.distributed import Client, LocalCluster
+
+    common = dict(dataroot=str(mini_world), version="v1.0-mini", raster="test", limit=16, anchors_k=4,
+                  chunk_size=8, quiet=True)
+    serial = build(BuildConfig(out=str(tmp_path / "serial"), workers=0, **common))
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        external = build(BuildConfig(out=str(tmp_path / "external"), scheduler=cluster.scheduler_address, **common))
+
+        def layers():  # on the worker: the confined rule processes its build left warm
+            from pipeline.labelling import job
+
+            return [p.layers for state in job._WORKER_STATE.values() for ex in state["rules"].values()
+                    for p in ex.procs.values()]
+
+        worker_layers = next(iter(client.run(layers).values()))
+    assert external.dataset_dir.name == serial.dataset_dir.name
+    assert _labels(external.dataset_dir) == _labels(serial.dataset_dir)
+    assert worker_layers and all("seccomp" in la and any(x.startswith("landlock") for x in la) for la in worker_layers)
