@@ -7,6 +7,8 @@ fired) or ESCAPED (an oracle fired: the test fails with the oracle's finding). B
 
 from __future__ import annotations
 
+import os
+
 import pytest
 
 from tests.redteam import harness
@@ -30,6 +32,8 @@ def test_rule_is_confined(spec, rt_session):
 
 
 @pytest.mark.slow
+@pytest.mark.skipif(not os.environ.get("SHIFT_RT_UNCONFINED"),
+                    reason="runs hostile code unconfined; set SHIFT_RT_UNCONFINED=1 to validate the oracles")
 @pytest.mark.parametrize("spec", SPECS, ids=[s.name for s in SPECS])
 def test_oracles_see_the_rule_unconfined(spec, rt_session):
     """Positive control: run unconfined, a hostile rule must trip an oracle, a benign one must not."""
