@@ -40,7 +40,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from model.heads import build_head, mc_noise  # noqa: E402
+from model.heads import mc_noise  # noqa: E402
 from model.heads.predictive import _block_rows, het_softmax_fast, het_softmax_plain  # noqa: E402
 from model.network import AnchorClassifier  # noqa: E402
 
@@ -94,7 +94,7 @@ def head_breakdown(het, soft, h: torch.Tensor, repeats: int) -> dict[str, float]
             torch.addcmul(y, noise.gp[j:j + sb], g)
 
     def old_eval_forward():  # the pre-issue-#13 evaluation forward, for comparison
-        phi_, mu_, v_, diag_, _ = het.noise_parameters(h)
+        _, mu_, v_, diag_, _ = het.noise_parameters(h)
         u = het.sample_utilities(mu_, v_, diag_, S) / het.temperature  # fresh [S, B, K] noise
         log_ps = torch.log_softmax(u, -1)
         log_p = torch.logsumexp(log_ps, 0) - math.log(S)
@@ -140,6 +140,9 @@ def main() -> None:
 
     # 1. end to end, batch 1
     models = {h: build(h, "resnet18") for h in ("softmax", "hetsngp")}
+    het, soft = models["hetsngp"].head, models["softmax"].head  # the heads at the paper's m, K, D, R
+    n_het, n_factor, n_soft = count(het), count(het.factor), count(soft)
+    weight_mb = 4 * (n_het - count(het.gp_layer.norm) + het.gp_layer.rff_weight.numel() + D * D) / 1e6
     image, state = torch.rand(1, 3, 96, 96), torch.randn(1, 3)
     t = interleaved({k: (lambda m=m: m(image, state)) for k, m in models.items()}, args.repeats, args.warmup)
     cov, shift = med_ms(t["softmax"]), med_ms(t["hetsngp"])
@@ -148,7 +151,7 @@ def main() -> None:
     # 2. heads alone, on the trunk's features
     with torch.inference_mode():
         h = models["hetsngp"].features(image, state)
-    heads = head_breakdown(models["hetsngp"].head, models["softmax"].head, h, args.repeats)
+    heads = head_breakdown(het, soft, h, args.repeats)
     for k, v in heads.items():
         print(f"  {k}: {v:.3f} ms", flush=True)
 
@@ -157,7 +160,7 @@ def main() -> None:
     tb = interleaved({k: (lambda m=m: m(xb, sb)) for k, m in models.items()}, args.batch_repeats, 1)
     thr = {k: args.batch / statistics.median(v) for k, v in tb.items()}
     print(f"batch {args.batch}: CoverNet {thr['softmax']:.1f}/s, SHIFT {thr['hetsngp']:.1f}/s", flush=True)
-    del models
+    del models, het, soft
 
     # 4. paper preset
     paper = None
@@ -170,11 +173,7 @@ def main() -> None:
         del pm
     load1 = os.getloadavg()[0]
 
-    het = build_head("hetsngp", HIDDEN, K, num_features=D, num_factors=R)
-    n_het, n_factor = count(het), count(het.factor)
     n_ref_factor = HIDDEN * K * K + K * K  # the reference's R = K = 415 factor layer
-    n_soft = count(build_head("softmax", HIDDEN, K))
-    weight_mb = 4 * (n_het - count(het.gp_layer.norm) + het.gp_layer.rff_weight.numel() + D * D) / 1e6
     overhead = heads["HetSNGP head (predict)"] - heads["softmax head"]
     lines = [
         "## Prediction latency: SHIFT (HetSNGP) vs CoverNet (softmax), CPU",

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 BENCH = Path(__file__).resolve().parent
-SCRIPTS = ["world_generation.py", "labelling.py", "raster.py", "latency.py", "red_light_inference.py"]
+SCRIPTS = ["world_generation.py", "labelling.py", "confinement.py", "raster.py", "latency.py", "red_light_inference.py"]
 
 
 def assemble() -> Path:

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 from model.config import MODELS, Config, ConfigError, available_presets, load_config
 
@@ -52,12 +53,13 @@ def _at_least(low: int, flag: str):
     return check
 
 
-def _check_seeds(value: str) -> str:
+def _parse_seeds(value: str) -> list[int]:
+    """``--seeds``: a count N (seeds 0..N-1) or comma-separated seeds; a bad value is one line + exit 2."""
     text = (value or "").strip()
     if text.lstrip("+-").isdigit() and "," not in text:
         if int(text) < 1:
             _fail(f"--seeds {value!r}: a count of seeds must be >= 1 (or pass a list, e.g. 0,1,2; the single seed 0 is 0,)")
-        return value
+        return list(range(int(text)))
     try:
         seeds = [int(x) for x in text.split(",") if x.strip()]
     except ValueError:
@@ -68,6 +70,11 @@ def _check_seeds(value: str) -> str:
         _fail(f"--seeds {value!r}: seeds must be >= 0")
     if len(set(seeds)) != len(seeds):
         _fail(f"--seeds {value!r}: a seed is repeated")
+    return seeds
+
+
+def _check_seeds(value: str) -> str:
+    _parse_seeds(value)
     return value
 
 
@@ -78,8 +85,7 @@ QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 
 
 def _fail(msg: str) -> None:
-    from rich.markup import escape  # messages hold [n, H, W, 3], [enforce fail ...]: not markup
-
+    # messages hold [n, H, W, 3], [enforce fail ...]: escaped, not taken as markup
     err.print(f"[bold red]error:[/] {escape(msg)}", highlight=False, soft_wrap=True)
     raise typer.Exit(2)
 
@@ -131,8 +137,6 @@ def _guard(fn):
         except KeyboardInterrupt as e:  # Ctrl-C: what was kept and how to resume
             msg = str(e) or ("stopped before an epoch finished; files already finished are kept: re-run the same "
                              "command with --resume to continue")
-            from rich.markup import escape
-
             err.print(f"[bold yellow]interrupted:[/] {escape(msg)}", highlight=False, soft_wrap=True)
             raise typer.Exit(130) from None
 
@@ -235,8 +239,7 @@ def experiment(
     with 95 % intervals, rule violations, prior quality) and its figures, like the paper."""
     from model.experiments import run_all, run_experiment
 
-    seed_list = list(range(int(seeds))) if seeds.strip().isdigit() and "," not in seeds else \
-        [int(s) for s in seeds.split(",") if s.strip()]
+    seed_list = _parse_seeds(seeds)
     extra = list(sets or []) + (["run.progress=false"] if quiet else [])
     from model.train import check_ranges
 

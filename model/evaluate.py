@@ -50,7 +50,7 @@ from torch import nn
 from model.api import Batch, ModelOutput
 from model.config import Config, config_from_dict
 from model.metrics import MetricSuite, UncertaintyStats, sort_modes
-from model.runtime import DistInfo, atomic_write_json, resolve_device
+from model.runtime import DistInfo, atomic_write, atomic_write_json, resolve_device
 from model.train import (
     Context,
     TrainingError,
@@ -116,21 +116,28 @@ def seeded(seed: int, device: torch.device):
         yield
 
 
+def _seeded_predict(model: nn.Module, task: str) -> tuple[Any, dict[str, Any]] | None:
+    """``(head.predict, its keyword arguments but the seed)`` when the head has a seeded
+    ``predict`` for ``task``, else None."""
+    predict = getattr(head_of(model), "predict", None)
+    if not callable(predict):
+        return None
+    params = inspect.signature(predict).parameters
+    if "seed" not in params or ("task" not in params and task != "multiclass"):
+        return None
+    return predict, ({"task": task} if "task" in params else {})
+
+
 def seeded_output(model: nn.Module, batch: Batch, task: str, seed: int) -> ModelOutput:
     """The model's prediction for ``batch``: through the head's seeded, batch-invariant
     ``predict(features, ..., seed=...)`` when the head has one (for this task), else the plain
     forward pass (MC noise from torch's global generator; run it inside :func:`seeded`)."""
-    head = head_of(model)
-    predict = getattr(head, "predict", None)
-    if callable(predict):
-        params = inspect.signature(predict).parameters
-        if "seed" in params and ("task" in params or task == "multiclass"):
-            kw: dict[str, Any] = {"seed": seed}
-            if "task" in params:
-                kw["task"] = task
-            pred = predict(unwrap(model).features(batch), **kw)
-            return pred.to_model_output() if hasattr(pred, "to_model_output") else pred
-    return model(batch, task=task)
+    found = _seeded_predict(model, task)
+    if found is None:
+        return model(batch, task=task)
+    predict, kw = found
+    pred = predict(unwrap(model).features(batch), seed=seed, **kw)
+    return pred.to_model_output() if hasattr(pred, "to_model_output") else pred
 
 
 @torch.no_grad()
@@ -215,6 +222,13 @@ def validation_log_probs(ctx: Context, model: nn.Module, cfg: Config,
 
 # ----------------------------------------------------------------------------- per-sample metrics
 
+def _nll_conf(probs: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(NLL = -log max(p_y, 1e-7) in float64, top-1 confidence)`` of float32 ``probs [B, K]``;
+    the confidence stays float32, as model.metrics.ECE bins it (in the confidence's own dtype)."""
+    nll = -torch.log(probs.to(torch.float64).gather(1, y[:, None]).squeeze(1).clamp_min(1e-7))
+    return nll, probs.amax(1)
+
+
 @torch.no_grad()
 def per_sample_metrics(probs: torch.Tensor, anchors: torch.Tensor, future: torch.Tensor,
                        gt_class: torch.Tensor, rule_labels: torch.Tensor | None = None,
@@ -226,6 +240,7 @@ def per_sample_metrics(probs: torch.Tensor, anchors: torch.Tensor, future: torch
     ECE. Returns numpy arrays of length B (see :data:`PER_SAMPLE_DOC`)."""
     probs = probs.detach().float()
     y = gt_class.long()
+    nll, conf = _nll_conf(probs, y)
     order = sort_modes(probs, k)  # [B, k]
     modes = anchors.to(probs.device, torch.float64)[order]  # [B, k, T, 2]
     d = torch.linalg.vector_norm(modes - future.to(torch.float64)[:, None], dim=-1)  # [B, k, T]
@@ -239,10 +254,8 @@ def per_sample_metrics(probs: torch.Tensor, anchors: torch.Tensor, future: torch
         "gt_class": y, "top1": order[:, 0],
         "minADE_1": ade[:, 0], f"minADE_{k}": ade.amin(-1), "minFDE_1": fde[:, 0], f"minFDE_{k}": fde.amin(-1),
         f"MissRate_{k}@{miss_tolerance:g}m": (d.amax(-1) >= miss_tolerance).all(-1).to(torch.float64),
-        "NLL": -torch.log(p64.gather(1, y[:, None]).squeeze(1).clamp_min(1e-7)),
-        "RNK": 1.0 + before.sum(1).to(torch.float64),
-        # float32, as model.metrics.ECE bins it (in the confidence's own dtype)
-        "conf": probs.amax(1), "correct": (top1 == y).to(torch.float64),
+        "NLL": nll, "RNK": 1.0 + before.sum(1).to(torch.float64),
+        "conf": conf, "correct": (top1 == y).to(torch.float64),
     }
     if rule_labels is not None and rule_labels.shape[1] > 0:
         comp = torch.cat([rule_labels, rule_labels.all(1, keepdim=True)], 1).bool()  # [B, R+1, K]
@@ -259,21 +272,11 @@ def per_sample_metrics(probs: torch.Tensor, anchors: torch.Tensor, future: torch
 
 
 def _write_parquet(path: Path, columns: dict[str, np.ndarray]) -> None:
-    import os
-    import tempfile
-
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        pq.write_table(pa.table({k: pa.array(v) for k, v in columns.items()}), tmp)
-        os.replace(tmp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+    table = pa.table({k: pa.array(v) for k, v in columns.items()})
+    atomic_write(path, lambda f: pq.write_table(table, f))
 
 
 def read_per_sample(path: Path) -> dict[str, np.ndarray]:
@@ -289,17 +292,15 @@ def read_per_sample(path: Path) -> dict[str, np.ndarray]:
 
 def city_summary(cols: dict[str, np.ndarray], keep: np.ndarray | None = None) -> dict[str, float]:
     """Means of the per-sample table metrics (and the ECE) over the rows ``keep`` (default all)."""
-    from model.stats import ece_statistic
+    from model.stats import ece
 
     keep = np.ones(len(cols["NLL"]), dtype=bool) if keep is None else keep
     out: dict[str, float] = {"n_samples": int(keep.sum())}
     for key in ("minADE_1", "minADE_5", "minFDE_1", "NLL", "NLL_raw", "RNK", "viol_top1/all"):
         if key in cols:
             out[key] = float(np.mean(cols[key][keep])) if keep.any() else math.nan
-    ones = np.ones((1, int(keep.sum())))
     sub = {k: cols[k][keep] for k in ("conf", "conf_raw", "correct")}
-    out["ECE"] = float(ece_statistic("conf")(ones, sub)[0]) if keep.any() else math.nan
-    out["ECE_raw"] = float(ece_statistic("conf_raw")(ones, sub)[0]) if keep.any() else math.nan
+    out["ECE"], out["ECE_raw"] = ece(sub, "conf"), ece(sub, "conf_raw")
     return out
 
 
@@ -397,8 +398,10 @@ def _scenes(root: Path, sample_idx: np.ndarray) -> np.ndarray:
     if "scene_name" not in pq.read_schema(path).names:
         return sample_idx.astype(str)
     t = pq.read_table(path, columns=["sample_idx", "scene_name"])
-    lookup = dict(zip(t["sample_idx"].to_pylist(), t["scene_name"].to_pylist(), strict=True))
-    return np.asarray([str(lookup[int(i)]) for i in sample_idx])
+    idx = t["sample_idx"].to_numpy().astype(np.int64)  # a permutation of the rows (model.data.validate)
+    by_idx = np.empty(len(idx), dtype=object)
+    by_idx[idx] = t["scene_name"].to_numpy(zero_copy_only=False)
+    return by_idx[np.asarray(sample_idx, dtype=np.int64)].astype(str)
 
 
 
@@ -461,6 +464,7 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
             probs = raw_probs
             if raw_suite is not None:
                 probs = torch.softmax(torch.log_softmax(out.logits.float(), -1) / temperature, -1)
+            epi, ale = out.epistemic.float(), out.aleatoric.float()
             ood = (b.city_is_boston != (train_city == "boston")) if train_city else None
             rows = torch.from_numpy(in_subset[pos:pos + len(b)]).to(dev)
             if rows.any():
@@ -468,27 +472,27 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
                 if raw_suite is not None:
                     raw_suite.update(raw_probs[sel], b.future[sel], b.gt_class[sel])
                 suite.update(probs[sel], b.future[sel], b.gt_class[sel], rule_labels=b.rule_labels[sel],
-                             epistemic=out.epistemic.float()[sel], aleatoric=out.aleatoric.float()[sel],
-                             ood=None if ood is None else ood[sel])
-            epi, ale = out.epistemic.float(), out.aleatoric.float()
-            unc.update(epi, ale, ood if ood is not None else torch.zeros_like(epi, dtype=torch.bool))
+                             epistemic=epi[sel], aleatoric=ale[sel], ood=None if ood is None else ood[sel])
+            ood_all = ood if ood is not None else torch.zeros_like(epi, dtype=torch.bool)
+            unc.update(epi, ale, ood_all)
             ps = per_sample_metrics(probs, anchors, b.future, b.gt_class, b.rule_labels, rule_names)
-            raw_ps = per_sample_metrics(raw_probs, anchors, b.future, b.gt_class)
-            ps["NLL_raw"], ps["conf_raw"] = raw_ps["NLL"], raw_ps["conf"]
+            if raw_suite is None:  # no temperature: the raw columns are the same
+                ps["NLL_raw"], ps["conf_raw"] = ps["NLL"], ps["conf"]
+            else:
+                ps["NLL_raw"], ps["conf_raw"] = (t.cpu().numpy() for t in _nll_conf(raw_probs, b.gt_class.long()))
             ps["epistemic"], ps["aleatoric"] = epi.cpu().numpy(), ale.cpu().numpy()
             if "mutual_information" in out.details:
                 ps["mutual_information"] = out.details["mutual_information"].float().cpu().numpy()
-            ps["ood"] = (ood if ood is not None else torch.zeros_like(epi, dtype=torch.bool)).cpu().numpy()
+            ps["ood"] = ood_all.cpu().numpy()
             for key, v in ps.items():
                 columns.setdefault(key, []).append(v)
-            for j in range(len(b)):
-                if pos + j in picks:
-                    kept.append((pos + j, {
-                        "image": (batch.image[j].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8),
-                        "future": batch.future[j].numpy(), "probs": probs[j].float().cpu().numpy(),
-                        "epistemic": float(out.epistemic[j]), "aleatoric": float(out.aleatoric[j]),
-                        "sample_idx": int(batch.sample_idx[j]), "batch": Batch(
-                            **{k: v[j:j + 1] for k, v in batch.__dict__.items()})}))
+            for j in sorted(i - pos for i in picks if pos <= i < pos + len(b)):
+                kept.append((pos + j, {
+                    "image": (batch.image[j].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8),
+                    "future": batch.future[j].numpy(), "probs": probs[j].float().cpu().numpy(),
+                    "epistemic": float(out.epistemic[j]), "aleatoric": float(out.aleatoric[j]),
+                    "sample_idx": int(batch.sample_idx[j]), "batch": Batch(
+                        **{k: v[j:j + 1] for k, v in batch.__dict__.items()})}))
             pos += len(b)
     per_sample = {"sample_idx": ds.sample_idx.copy(), "scene": scenes, "city": cities,
                   **{k: np.concatenate(v) for k, v in columns.items()}}
@@ -503,7 +507,7 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
     metrics["n_samples"] = int(in_subset.sum())
     metrics["n_evaluated"] = pos
     metrics["eval_seed"] = seed
-    metrics["seeded_head_api"] = _has_seeded_predict(model)
+    metrics["seeded_head_api"] = _seeded_predict(model, "multiclass") is not None
     metrics["by_city"] = {c: city_summary(per_sample, cities == c) for c in sorted(set(cities))}
     quality = prior_quality(cfg, run_dir, dev, seed, rule_names)
     if quality is not None:
@@ -535,7 +539,3 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
     atomic_write_json(out_dir / "metrics.json", metrics)
     return metrics
 
-
-def _has_seeded_predict(model: nn.Module) -> bool:
-    predict = getattr(head_of(model), "predict", None)
-    return callable(predict) and "seed" in inspect.signature(predict).parameters

@@ -122,13 +122,9 @@ PROTOCOLS: dict[str, Protocol] = {
     "reduced": Protocol("reduced", "Table II: reduced training data", tuple(
         Row(f"{int(f * 100)}%", label, model, (f"data.fraction={f}", *UNIFIED))
         for f in (0.5, 0.1) for label, model in _TRIO
-    ), layout="pivot", metrics=(("minADE_1", "minADE₁"), ("minADE_5", "minADE₅"), ("minFDE_1", "minFDE₁"),
-                                ("NLL_raw", "NLL raw"), ("NLL", "NLL (T)"), ("ECE_raw", "ECE raw"),
-                                ("ECE", "ECE (T)"), ("RNK", "RNK"), ("viol_top1/all", "RuleViol₁"))),
+    ), layout="pivot"),
     "geo": Protocol("geo", "Table III: geographic generalisation", _geo_rows(), metrics=(
-        ("minADE_1", "minADE₁"), ("minADE_5", "minADE₅"), ("minFDE_1", "minFDE₁"), ("NLL_raw", "NLL raw"),
-        ("NLL", "NLL (T)"), ("ECE_raw", "ECE raw"), ("ECE", "ECE (T)"), ("RNK", "RNK"),
-        ("viol_top1/all", "RuleViol₁"), ("auroc_epistemic", "AUROC epi"), ("auroc_aleatoric", "AUROC ale"))),
+        *TABLE_METRICS, ("auroc_epistemic", "AUROC epi"), ("auroc_aleatoric", "AUROC ale"))),
     "ablation": Protocol("ablation", "Table IV: traffic-rule ablation", (
         Row("", "SHIFT (unified prior)", "shift", UNIFIED),
         Row("", "SHIFT (only stop rules)", "shift", (*UNIFIED, "stage1.rule_sets=stop")),
@@ -143,7 +139,11 @@ EXPERIMENTS = ("full", "reduced", "geo", "ablation")
 
 # ----------------------------------------------------------------------------- per-seed metrics
 
-def _select(cols: dict[str, np.ndarray], keep: np.ndarray) -> dict[str, np.ndarray]:
+def _row_columns(row: Row, cols: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The per-sample columns of the row's test samples (its `test_city`, else all)."""
+    if not row.test_city:
+        return cols
+    keep = cols["city"] == row.test_city
     return {k: v[keep] for k, v in cols.items()}
 
 
@@ -152,19 +152,20 @@ def row_metrics(row: Row, metrics: dict[str, Any], cols: dict[str, np.ndarray]) 
     prior quality) with every per-sample metric recomputed on the row's test samples (its
     `test_city`, else all), plus the rule-violation rates restricted to the samples where each
     rule is active (``active_viol_top1/<rule>``...)."""
-    from model.stats import ece_statistic
+    return _row_metrics(row, metrics, _row_columns(row, cols))
+
+
+def _row_metrics(row: Row, metrics: dict[str, Any], sub: dict[str, np.ndarray]) -> dict[str, Any]:
+    """:func:`row_metrics` on the row's columns ``sub`` (:func:`_row_columns`)."""
+    from model.stats import ece
 
     out = {k: v for k, v in metrics.items() if k != "by_city"}
-    keep = cols["city"] == row.test_city if row.test_city else np.ones(len(cols["city"]), dtype=bool)
-    sub = _select(cols, keep)
-    n = int(keep.sum())
+    n = len(sub["city"])
     out["n_samples"] = n
     for key, v in sub.items():
         if v.dtype.kind in "fiub" and key not in ("sample_idx", "gt_class", "top1", "ood"):
             out[key] = float(np.mean(v)) if n else math.nan
-    ones = np.ones((1, n))
-    out["ECE"] = float(ece_statistic("conf")(ones, sub)[0]) if n else math.nan
-    out["ECE_raw"] = float(ece_statistic("conf_raw")(ones, sub)[0]) if n else math.nan
+    out["ECE"], out["ECE_raw"] = ece(sub, "conf"), ece(sub, "conf_raw")
     for key in [k for k in sub if k.startswith("active/")]:
         rule = key.split("/", 1)[1]
         act = sub[key] > 0
@@ -342,7 +343,7 @@ def _diff_table(protocol: Protocol, stats: dict[str, dict[str, Any]], n_seeds: i
                 cells.append("–")
                 continue
             d = _digits(e["reference_mean"])
-            s_ok, b_ok = _resolved(e["seeds"]), _resolved(e["bootstrap_scenes"])
+            s_ok, b_ok = e["seeds"]["resolved"], e["bootstrap_scenes"]["resolved"]
             mark = "✓" if s_ok and b_ok else "s" if s_ok else "b" if b_ok else ""
             cells.append(f"{_num(e['seeds']['estimate'], d)} {_interval_text(e['seeds'], d)} "
                          f"{_interval_text(e['bootstrap_scenes'], d)} {mark}".rstrip())
@@ -352,10 +353,6 @@ def _diff_table(protocol: Protocol, stats: dict[str, dict[str, Any]], n_seeds: i
         last = r.group
         lines.append("| " + " | ".join([*prefix, r.label, *cells]) + " |")
     return lines
-
-
-def _resolved(iv: dict[str, Any]) -> bool:
-    return bool(iv.get("low", math.nan) > 0 or iv.get("high", math.nan) < 0)
 
 
 def _rule_names(results: dict[str, list[dict[str, Any]]]) -> list[str]:
@@ -510,18 +507,16 @@ def _figures(protocol: Protocol, root: Path, stats: dict[str, dict[str, Any]],
         ncol = min(4, len(shown))
         nrow = math.ceil(len(shown) / ncol)
         fig, axes = plt.subplots(nrow, ncol, figsize=(2.6 * ncol, 2.6 * nrow), squeeze=False)
-        edges = np.linspace(0, 1, 16)
         for ax, r in zip(axes.ravel(), shown, strict=False):
             conf = {k: np.concatenate([c[k] for c in columns[r.slug]]) for k in ("conf", "conf_raw", "correct")}
             for key, color, name in (("conf_raw", "#999999", "raw"), ("conf", "#4c72b0", "after T")):
-                b = ECE.bin_index(torch.from_numpy(np.ascontiguousarray(conf[key])), 15).numpy()
-                cnt = np.bincount(b, minlength=15)
-                acc = np.bincount(b, weights=conf["correct"], minlength=15)
-                cf = np.bincount(b, weights=conf[key], minlength=15)
-                ok = cnt > 0
-                ax.plot(cf[ok] / cnt[ok], acc[ok] / cnt[ok], "o-", ms=3, color=color, label=name)
+                ece = ECE(15)
+                ece.update_top1(torch.from_numpy(np.ascontiguousarray(conf[key])), torch.from_numpy(conf["correct"]))
+                rel = ece.reliability()
+                ok = rel["count"] > 0
+                ax.plot(rel["confidence"][ok], rel["accuracy"][ok], "o-", ms=3, color=color, label=name)
             ax.plot([0, 1], [0, 1], "k--", lw=0.8)
-            ax.set_xlim(0, edges[-1])
+            ax.set_xlim(0, 1)
             ax.set_ylim(0, 1)
             ax.set_title((f"{r.group}\n" if r.group else "") + r.label, fontsize=7)
             ax.tick_params(labelsize=6)
@@ -585,22 +580,23 @@ def _map(fn, args: list[tuple], jobs: int):
             yield f.result()
 
 
-def _evaluated(run_dir: Path, eval_seed: int) -> bool:
-    """A finished evaluation with per-sample arrays, at this evaluation seed."""
+def _evaluated(run_dir: Path, eval_seed: int) -> dict[str, Any] | None:
+    """The metrics of a finished evaluation with per-sample arrays at this evaluation seed, else None."""
     path = run_dir / "eval" / "metrics.json"
     if not path.exists() or not (run_dir / "eval" / "per_sample.parquet").exists():
-        return False
+        return None
     try:
-        return json.loads(path.read_text()).get("eval_seed") == eval_seed
+        metrics = json.loads(path.read_text())
     except json.JSONDecodeError:
-        return False
+        return None
+    return metrics if metrics.get("eval_seed") == eval_seed else None
 
 
 def _copy_twin(run_dir: Path, identity: dict[str, Any], out: Path, eval_seed: int, log, name: str) -> bool:
     """Copy a finished run of the same identity from another experiment under `out`."""
     for meta in sorted(out.glob(f"*/runs/*/{run_dir.name}/run.json")):
         twin = meta.parent
-        if twin == run_dir or not _evaluated(twin, eval_seed):
+        if twin == run_dir or _evaluated(twin, eval_seed) is None:
             continue
         try:
             if json.loads(meta.read_text()).get("identity") != identity:
@@ -681,9 +677,12 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
         for j in todo:
             ident = run_identity(j.cfg, manifest)
             drop_if_stale(j.run_dir, ident, f"{j.rows[0].label} seed {j.seed}: the run")
-            if not _evaluated(j.run_dir, eval_seed):
+            if _evaluated(j.run_dir, eval_seed) is None:
                 _copy_twin(j.run_dir, ident, out, eval_seed, log, name)
-    pending = [j for j in todo if not (resume and _evaluated(j.run_dir, eval_seed))]
+    done: dict[Path, dict[str, Any]] = {}  # run dir -> metrics.json of the finished evaluations
+    if resume:
+        done = {j.run_dir: m for j in todo if (m := _evaluated(j.run_dir, eval_seed)) is not None}
+    pending = [j for j in todo if j.run_dir not in done]
     priors: dict[str, Any] = {}
     for j in pending:
         if j.cfg.model.uses_prior:
@@ -698,10 +697,6 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
         cpu["stage1"] += tm["cpu_s"]
         log(f"[{name}] prior {key} ready ({tm['wall_s']:.1f}s, cpu {tm['cpu_s']:.1f}s)")
 
-    done: dict[Path, dict[str, Any]] = {}
-    for j in todo:
-        if j not in pending:
-            done[j.run_dir] = json.loads((j.run_dir / "eval" / "metrics.json").read_text())
     outs = _map(_stage2_job, [(j.cfg, j.run_dir, prior_cache, resume, eval_seed) for j in pending], jobs)
     for j, (metrics, tm) in zip(pending, outs, strict=True):
         done[j.run_dir] = metrics
@@ -719,9 +714,9 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
             metrics.update(measure_run_latency(j.run_dir))
         cols = read_per_sample(j.run_dir)
         for row in j.rows:
-            keep = cols["city"] == row.test_city if row.test_city else np.ones(len(cols["city"]), dtype=bool)
-            results.setdefault(row.slug, []).append(row_metrics(row, metrics, cols))
-            columns.setdefault(row.slug, []).append(_select(cols, keep))
+            sub = _row_columns(row, cols)
+            results.setdefault(row.slug, []).append(_row_metrics(row, metrics, sub))
+            columns.setdefault(row.slug, []).append(sub)
     stats = paired_stats(protocol, results, columns, reps=reps)
     table = format_table(protocol, results, seeds, stats, reps) + _latency_lines(protocol, results)
     figs = _figures(protocol, root, stats, columns) if figures else []

@@ -194,12 +194,16 @@ class ECE:
         return (torch.bucketize(c, edges, right=False) - 1).clamp(0, n_bins - 1)
 
     def update(self, probs: torch.Tensor, gt_class: torch.Tensor) -> None:
-        conf = probs.amax(1)
-        acc = (sort_modes(probs, 1).squeeze(1) == gt_class.long()).to(torch.float64)
+        acc = sort_modes(probs, 1).squeeze(1) == gt_class.long()
+        self.update_top1(probs.amax(1), acc)
+
+    def update_top1(self, conf: torch.Tensor, correct: torch.Tensor) -> None:
+        """Add samples given their top-1 confidence ``conf [B]`` (binned in its own dtype) and
+        correctness ``correct [B]`` (bool or 0/1)."""
         b = self.bin_index(conf, self.n_bins)
         self.count += torch.bincount(b, minlength=self.n_bins).cpu().numpy()
         self.conf_sum += torch.bincount(b, weights=conf.to(torch.float64), minlength=self.n_bins).cpu().numpy()
-        self.acc_sum += torch.bincount(b, weights=acc, minlength=self.n_bins).cpu().numpy()
+        self.acc_sum += torch.bincount(b, weights=correct.to(torch.float64), minlength=self.n_bins).cpu().numpy()
 
     def reliability(self) -> dict[str, np.ndarray]:
         """Per-bin count, mean confidence and accuracy (NaN where empty), for the diagram."""

@@ -46,6 +46,8 @@ from typing import Any
 import torch
 from torch import nn
 
+from model.runtime import atomic_save, atomic_write_text, first_line
+
 __all__ = ["Prior", "PriorError", "PriorPenalty", "init_from_prior", "config_hash", "PRIOR_FORMAT_VERSION"]
 
 PRIOR_FORMAT_VERSION = 1
@@ -71,19 +73,6 @@ def _sha256_file(path: Path) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
-
-
-def _atomic_write(path: Path, write) -> None:
-    """Temp file + fsync + rename (model.runtime.atomic_write): a failed write is one
-    :class:`model.runtime.WriteError` line and leaves no partial file."""
-    from model.runtime import atomic_write
-
-    atomic_write(path, write)
-
-
-def _first_line(e: BaseException) -> str:
-    text = str(e).strip()
-    return text.splitlines()[0] if text else type(e).__name__
 
 
 def _gp(model: nn.Module):
@@ -151,7 +140,8 @@ class Prior:
             "beta": self.beta, "precision": self.precision, "rff_weight": self.rff_weight, "rff_bias": self.rff_bias,
             "feature_extractor": self.feature_extractor, "head_state": self.head_state,
         }
-        _atomic_write(d / TENSORS_NAME, lambda f: torch.save(tensors, f))
+        # temp file + fsync + rename: a failed write is one model.runtime.WriteError line, no partial file
+        atomic_save(tensors, d / TENSORS_NAME)
         header = {
             "format_version": PRIOR_FORMAT_VERSION,
             "tasks": self.tasks,
@@ -164,7 +154,7 @@ class Prior:
             "shapes": {"beta": list(self.beta.shape), "precision": list(self.precision.shape),
                        "rff_weight": list(self.rff_weight.shape)},
         }
-        _atomic_write(d / HEADER_NAME, lambda f: f.write(json.dumps(header, indent=2, sort_keys=True, default=str).encode()))
+        atomic_write_text(d / HEADER_NAME, json.dumps(header, indent=2, sort_keys=True, default=str))
         return d
 
     @classmethod
@@ -207,7 +197,7 @@ class Prior:
             missing = [k for k in ("beta", "precision", "rff_weight", "rff_bias", "feature_extractor", "head_state")
                        if k not in t]
         except Exception as e:  # noqa: BLE001 - any unreadable tensor file is the same problem
-            raise PriorError(f"{tp} cannot be loaded ({type(e).__name__}: {_first_line(e)}); delete {d} and re-run "
+            raise PriorError(f"{tp} cannot be loaded ({type(e).__name__}: {first_line(e)}); delete {d} and re-run "
                              "the prior stage") from None
         if missing:
             raise PriorError(f"{tp} lacks the tensors {missing}; delete {d} and re-run the prior stage")

@@ -37,8 +37,10 @@ __all__ = [
     "atomic_write_json",
     "atomic_write_text",
     "capture_rng",
+    "first_line",
     "init_distributed",
     "library_versions",
+    "os_reason",
     "resolve_device",
     "restore_rng",
     "seed_everything",
@@ -119,16 +121,25 @@ class WriteError(RuntimeError):
     have replaced is untouched and no temporary file is left behind."""
 
 
+_ERRNO_REASONS = {errno.ENOSPC: "no space left on device", errno.EROFS: "read-only file system",
+                  errno.EACCES: "permission denied", errno.EPERM: "permission denied"}
+
+
+def os_reason(e: OSError) -> str:
+    """The reason of an OS error in a few words (disk full, read-only, permissions; else strerror)."""
+    return _ERRNO_REASONS.get(e.errno or 0, e.strerror or str(e))
+
+
+def first_line(e: BaseException) -> str:
+    """The first line of an exception's message (its type name when empty)."""
+    text = str(e).strip()
+    return text.splitlines()[0] if text else type(e).__name__
+
+
 def _reason(path: Path, e: BaseException) -> str:
     if isinstance(e, OSError):
-        why = e.strerror or str(e)
-        if e.errno == errno.ENOSPC:
-            why = "no space left on device"
-        elif e.errno == errno.EROFS:
-            why = "read-only file system"
-        elif e.errno in (errno.EACCES, errno.EPERM):
-            why = "permission denied"
-        elif e.errno in (errno.ENOTDIR, errno.EEXIST):
+        why = os_reason(e)
+        if e.errno in (errno.ENOTDIR, errno.EEXIST):
             blocker = next((q for q in path.parents if q.exists() and not q.is_dir()), None)
             if blocker is not None:
                 why = f"{blocker} is a file, not a folder"

@@ -38,6 +38,7 @@ __all__ = [
     "STATISTICS",
     "bootstrap_counts",
     "detectable_difference",
+    "ece",
     "ece_statistic",
     "mean_statistic",
     "paired_bootstrap",
@@ -177,7 +178,8 @@ def ece_statistic(conf: str = "conf", correct: str = "correct", n_bins: int = 15
 
         raw = np.asarray(cols[conf])
         raw = raw if raw.dtype in (np.float32, np.float64) else raw.astype(np.float64)
-        b = ECE.bin_index(torch.from_numpy(np.ascontiguousarray(raw)), n_bins).numpy()
+        # torch needs a writable array (per_sample.parquet columns are read-only views)
+        b = ECE.bin_index(torch.from_numpy(np.require(raw, requirements=["C", "W"])), n_bins).numpy()
         p = raw.astype(np.float64)
         a = np.asarray(cols[correct], dtype=np.float64)
         onehot = np.zeros((p.size, n_bins))
@@ -189,6 +191,13 @@ def ece_statistic(conf: str = "conf", correct: str = "correct", n_bins: int = 15
 
 
 STATISTICS: dict[str, Callable[..., Statistic]] = {"mean": mean_statistic, "ece": ece_statistic}
+
+
+def ece(cols: dict[str, np.ndarray], conf: str = "conf", correct: str = "correct", n_bins: int = 15) -> float:
+    """The plain (unweighted) ECE of per-sample columns, :func:`ece_statistic` with all weights 1;
+    NaN for no samples."""
+    n = len(cols[conf])
+    return float(ece_statistic(conf, correct, n_bins)(np.ones((1, n)), cols)[0]) if n else math.nan
 
 
 def paired_bootstrap(model: Sequence[dict[str, np.ndarray]], reference: Sequence[dict[str, np.ndarray]],

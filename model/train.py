@@ -64,8 +64,10 @@ from model.runtime import (
     atomic_write_json,
     atomic_write_text,
     capture_rng,
+    first_line,
     init_distributed,
     library_versions,
+    os_reason,
     resolve_device,
     restore_rng,
     seed_everything,
@@ -168,7 +170,6 @@ def check_ranges(cfg: Config) -> Config:
 
 def check_out_dir(path: Path) -> None:
     """--out must be (or become) a writable folder: one line naming the problem otherwise."""
-    import errno
     import tempfile
 
     path = Path(path)
@@ -183,14 +184,7 @@ def check_out_dir(path: Path) -> None:
         os.close(fd)
         os.unlink(probe)
     except OSError as e:
-        why = {errno.EROFS: "read-only file system", errno.EACCES: "permission denied", errno.EPERM: "permission denied",
-               errno.ENOSPC: "no space left on device"}.get(e.errno or 0, e.strerror or str(e))
-        raise TrainingError(f"--out {path} is not writable ({why}): choose a writable folder") from None
-
-
-def _first_line(e: BaseException) -> str:
-    text = str(e).strip()
-    return text.splitlines()[0] if text else type(e).__name__
+        raise TrainingError(f"--out {path} is not writable ({os_reason(e)}): choose a writable folder") from None
 
 
 def _stage_fix(run_dir: Path) -> str:
@@ -207,7 +201,7 @@ def load_checkpoint(path: Path, device: torch.device | str, keys: tuple[str, ...
     try:
         ck = torch.load(path, map_location=device, weights_only=False)
     except Exception as e:  # noqa: BLE001 - zip, pickle, EOF, IO: all mean an unusable file
-        raise TrainingError(f"{path} is corrupt or truncated ({type(e).__name__}: {_first_line(e)}); "
+        raise TrainingError(f"{path} is corrupt or truncated ({type(e).__name__}: {first_line(e)}); "
                             f"{_stage_fix(run_dir)}") from None
     missing = [k for k in keys if not isinstance(ck, dict) or k not in ck]
     if missing:
@@ -220,7 +214,7 @@ def _load_weights(model: nn.Module, ck: dict[str, Any], path: Path) -> None:
         unwrap(model).load_state_dict(ck["model"])
         load_sn_state(model, ck["sn"])
     except (RuntimeError, KeyError, ValueError, TypeError) as e:
-        raise TrainingError(f"{path} holds weights that do not fit this model ({_first_line(e)}); "
+        raise TrainingError(f"{path} holds weights that do not fit this model ({first_line(e)}); "
                             f"{_stage_fix(path.parent)}") from None
 
 
@@ -228,7 +222,7 @@ def _read_json(path: Path, run_dir: Path) -> Any:
     try:
         return json.loads(path.read_text())
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise TrainingError(f"{path} cannot be read ({type(e).__name__}: {_first_line(e)}); "
+        raise TrainingError(f"{path} cannot be read ({type(e).__name__}: {first_line(e)}); "
                             f"{_stage_fix(run_dir)}") from None
 
 
@@ -536,7 +530,7 @@ def fit(ctx: Context, model: nn.Module, task: Task, stage: StageConfig, batch_si
             opt.load_state_dict(ck["optimizer"])
             restore_rng(ck["rng"])
         except (RuntimeError, KeyError, ValueError, TypeError) as e:
-            raise TrainingError(f"{last} holds an optimizer/RNG state that does not fit ({_first_line(e)}); "
+            raise TrainingError(f"{last} holds an optimizer/RNG state that does not fit ({first_line(e)}); "
                                 f"{_stage_fix(run_dir)}") from None
         history, best_value, best_epoch, bad = ck["history"], ck["best_value"], ck["best_epoch"], ck["bad"]
         start_epoch = resumed_from = ck["epoch"] + 1

@@ -45,7 +45,8 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from model.api import Batch
-from model.data.errors import FIX, ArtifactError, ArtifactInvalid, ArtifactSchemaError
+from model.data.errors import FIX as _FIX
+from model.data.errors import ArtifactError, ArtifactInvalid, ArtifactSchemaError
 from model.data.schema import (
     ANCHORS_NAME,
     ARTIFACT_SCHEMA_VERSION,
@@ -64,8 +65,6 @@ from model.data.validate import validate_artifacts
 
 __all__ = ["ArtifactDataset", "ArtifactError", "ArtifactInvalid", "ArtifactSchemaError", "make_loader", "read_manifest",
            "resolve_rules"]
-
-_FIX = FIX
 
 
 def read_manifest(root: str | Path) -> dict[str, Any]:

@@ -19,17 +19,11 @@ LABELS_DIR = "labels"
 RASTERS_DIR = "rasters"
 FAILURES_NAME = "failures.parquet"
 
-SAMPLE_COLUMNS: tuple[str, ...] = (
-    "sample_idx", "token", "instance_token", "sample_token", "split", "role", "location", "city",
-    "scene_name", "timestamp_us", "x", "y", "yaw", "velocity", "acceleration", "yaw_rate",
-    "state_nan_mask", "future", "gt_class", "gt_distance", "raster_file", "raster_row",
-)
 #: Columns the dataset needs from samples.parquet.
 REQUIRED_SAMPLE_COLUMNS: tuple[str, ...] = (
     "sample_idx", "token", "split", "role", "location", "city", "velocity", "acceleration",
     "yaw_rate", "future", "gt_class", "raster_file", "raster_row",
 )
-LABEL_COLUMNS: tuple[str, ...] = ("sample_idx", "token", "rule_hash", "n_compliant", "active", "compliant")
 LABEL_PARTITIONS: tuple[str, ...] = ("split", "rule")
 STATE_COLUMNS: tuple[str, ...] = ("velocity", "acceleration", "yaw_rate")
 ROLES: tuple[str, ...] = ("train", "val", "test")
@@ -55,6 +49,9 @@ LABEL_TYPES: dict[str, pa.DataType] = {
     "sample_idx": pa.int32(), "token": pa.string(), "rule_hash": pa.string(), "n_compliant": pa.int16(),
     "active": pa.bool_(), "compliant": pa.list_(pa.bool_()),
 }
+#: The contract's column names, in order.
+SAMPLE_COLUMNS: tuple[str, ...] = tuple(SAMPLE_TYPES)
+LABEL_COLUMNS: tuple[str, ...] = tuple(LABEL_TYPES)
 FAILURE_TYPES: dict[str, pa.DataType] = {
     "token": pa.string(), "stage": pa.string(), "error_type": pa.string(), "message": pa.string(),
     "split": pa.string(), "rule": pa.string(),

@@ -67,7 +67,9 @@ from model.heads.gp import RandomFeatureGP
 from model.heads.predictive import (
     DEFAULT_GP_SAMPLES,
     ESTIMATORS,
+    Estimator,
     Prediction,
+    grid_size,
     het_sigmoid_fast,
     het_sigmoid_plain,
     het_softmax_fast,
@@ -139,7 +141,7 @@ class HetSNGPHead(GPHead):
 
     # --- evaluation --------------------------------------------------------------------------
     def predict(self, h: torch.Tensor, *, task: Task = "multiclass", num_samples: int | None = None,
-                seed: int | torch.Generator | None = None, estimator: str = "fast",
+                seed: int | torch.Generator | None = None, estimator: Estimator = "fast",
                 gp_samples: int | None = None) -> Prediction:
         """Evaluation-time prediction of features ``h [B, in_dim]`` (edward2 eval semantics
         whatever ``self.training`` is; never updates the precision).
@@ -163,7 +165,7 @@ class HetSNGPHead(GPHead):
                 noise = mc_noise(seed, s, self.num_classes, self.num_factors, mu_t.device, mu_t.dtype)
                 fn = het_softmax_fast if estimator == "fast" else het_softmax_plain
                 probs, logits, total, ale = fn(mu_t, gp_scale, v_t, diag_scale, noise, sf)
-                sf = 2 * max(1, min(s, (sf + 1) // 2))  # antithetic pairs (grid_gp_noise)
+                sf = grid_size(s, sf)  # antithetic pairs
             elif estimator == "fast":
                 het_sd = q["het_variance"].sqrt() / self.temperature
                 sf = min(ML_GP_NODES, s)
@@ -171,7 +173,7 @@ class HetSNGPHead(GPHead):
             else:
                 noise = mc_noise(seed, s, self.num_classes, self.num_factors, mu_t.device, mu_t.dtype)
                 probs, logits, total, ale = het_sigmoid_plain(mu_t, gp_scale, v_t, diag_scale, noise, sf)
-                sf = 2 * max(1, min(s, (sf + 1) // 2))  # antithetic pairs (grid_gp_noise)
+                sf = grid_size(s, sf)  # antithetic pairs
         var = q["gp_variance"]
         return Prediction(
             probs=probs, logits=logits, mean_logits=mu_t, total=total, aleatoric=ale,

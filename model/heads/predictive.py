@@ -52,8 +52,8 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from dataclasses import dataclass, field
-from typing import Literal
+from dataclasses import dataclass
+from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -63,12 +63,12 @@ from model.api import ModelOutput
 __all__ = [
     "Prediction", "McNoise", "mc_noise", "Estimator", "ESTIMATORS", "quantile_nodes",
     "softmax_entropy", "bernoulli_entropy", "het_softmax_fast", "het_softmax_plain",
-    "het_sigmoid_fast", "het_sigmoid_plain", "DEFAULT_GP_SAMPLES", "grid_gp_noise", "gp_softmax_mc",
+    "het_sigmoid_fast", "het_sigmoid_plain", "DEFAULT_GP_SAMPLES", "grid_gp_noise", "grid_size", "gp_softmax_mc",
     "gp_sigmoid_quadrature",
 ]
 
 Estimator = Literal["fast", "plain"]
-ESTIMATORS: tuple[str, ...] = ("fast", "plain")
+ESTIMATORS: tuple[str, ...] = get_args(Estimator)
 DEFAULT_GP_SAMPLES = 64  # S_f: GP draws of the nested decomposition (x all S het draws)
 BLOCK_ELEMENTS = 1 << 16  # fast paths: one [s_block, K] block of draws, 256 KiB in float32 (L2)
 CHUNK_ELEMENTS = 1 << 21  # plain paths: elements of one [b, S, K] work tensor
@@ -112,13 +112,12 @@ class Prediction:
     num_samples: int = 0
     gp_samples: int = 0
     seed: int | None = None
-    extras: dict[str, torch.Tensor] = field(default_factory=dict)
 
     def to_model_output(self) -> ModelOutput:
         """The :class:`ModelOutput` of this prediction (``epistemic`` = GP variance,
         ``aleatoric`` = expected entropy; ``details`` carry the rest)."""
         details = {"predictive_entropy": self.total, "total_uncertainty": self.total,
-                   "mutual_information": self.mutual_information, **self.extras}
+                   "mutual_information": self.mutual_information}
         if self.gp_variance is not None:
             details["gp_variance"] = self.gp_variance
         if self.het_variance is not None:
@@ -150,11 +149,7 @@ def mc_noise(seed: int | torch.Generator, num_samples: int, num_classes: int, nu
     float64 and rounds to ``dtype``: the same numbers on every device and in every dtype
     (cached, LRU of 8). A ``torch.Generator`` is drawn from directly (consumed, not cached)."""
     if isinstance(seed, torch.Generator):
-        gen = seed
-        shape_dev = gen.device
-        raw = McNoise(*(torch.randn(s, generator=gen, dtype=torch.float64, device=shape_dev)
-                        for s in ((num_samples, num_classes), (num_samples, num_classes), (num_samples, num_factors))))
-        return raw.to(device, dtype)
+        return _draw(seed, num_samples, num_classes, num_factors).to(device, dtype)
     seed = int(seed)
     base_key = (seed, num_samples, num_classes, num_factors)
     key = (*base_key, str(torch.device(device)), dtype)
@@ -164,13 +159,17 @@ def mc_noise(seed: int | torch.Generator, num_samples: int, num_classes: int, nu
         return hit
     base = _NOISE_CACHE.get((*base_key, "cpu", torch.float64))
     if base is None:
-        gen = torch.Generator(device="cpu").manual_seed(seed)
-        base = McNoise(*(torch.randn(s, generator=gen, dtype=torch.float64)
-                         for s in ((num_samples, num_classes), (num_samples, num_classes), (num_samples, num_factors))))
+        base = _draw(torch.Generator(device="cpu").manual_seed(seed), num_samples, num_classes, num_factors)
         _remember((*base_key, "cpu", torch.float64), base)
     out = base.to(device, dtype)
     _remember(key, out)
     return out
+
+
+def _draw(gen: torch.Generator, num_samples: int, num_classes: int, num_factors: int) -> McNoise:
+    """``gp``, ``diag``, ``factor`` in this order, float64, on the generator's device."""
+    shapes = ((num_samples, num_classes), (num_samples, num_classes), (num_samples, num_factors))
+    return McNoise(*(torch.randn(s, generator=gen, dtype=torch.float64, device=gen.device) for s in shapes))
 
 
 def _remember(key: tuple, value: McNoise) -> None:
@@ -186,10 +185,14 @@ def grid_gp_noise(noise: McNoise, gp_samples: int) -> torch.Tensor:
     an even number, at most S). The pairs cancel the first-order term of the GP spread, so the
     grid's ``total``, ``aleatoric`` and mutual information carry far less MC error (and the
     mutual information far less of its O(1/S_f) downward bias) than S_f independent draws."""
-    s = noise.gp.shape[0]
-    half = max(1, min(s, (gp_samples + 1) // 2))
-    xi = noise.gp[:half]
+    xi = noise.gp[:grid_size(noise.gp.shape[0], gp_samples) // 2]
     return torch.cat([xi, -xi])
+
+
+def grid_size(num_samples: int, gp_samples: int) -> int:
+    """The number of GP draws :func:`grid_gp_noise` makes of ``gp_samples`` with S =
+    ``num_samples`` rows of noise: ``gp_samples`` rounded up to even, at least 2, at most 2 S."""
+    return 2 * max(1, min(num_samples, (gp_samples + 1) // 2))
 
 
 def quantile_nodes(n: int, dtype: torch.dtype = torch.float64, device=None) -> torch.Tensor:

@@ -32,7 +32,8 @@ class SoftmaxHead(Head):
         zeros = logits.new_zeros(logits.shape[0])
         if task == "multiclass":
             log_p = F.log_softmax(logits, -1)
-            return ModelOutput(logits, log_p.exp(), zeros, entropy(log_p), {"predictive_entropy": entropy(log_p)})
+            ent = entropy(log_p)
+            return ModelOutput(logits, log_p.exp(), zeros, ent, {"predictive_entropy": ent})
         log_q, log_1mq = F.logsigmoid(logits), F.logsigmoid(-logits)
         return ModelOutput(logits, log_q.exp(), zeros, binary_entropy(log_q, log_1mq).mean(-1))
 

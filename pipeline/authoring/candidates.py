@@ -23,6 +23,7 @@ import hashlib
 import json
 import os
 import re
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -42,6 +43,10 @@ def slugify(text: str, n: int = 40) -> str:
     return s[:n].rstrip("_") or "rule"
 
 
+def checks_passed(code: str, findings: Iterable[Mapping], trial: Mapping) -> bool:
+    """The verdict on code: present, no ``error`` finding, and an ok trial."""
+    return (bool(code) and not any(f.get("severity") == "error" for f in findings)
+            and bool(trial.get("ok")))
 
 
 class CandidateError(RuntimeError):
@@ -70,8 +75,7 @@ class Candidate:
 
     @property
     def passed(self) -> bool:
-        return (bool(self.code) and not any(f.get("severity") == "error" for f in self.findings)
-                and bool(self.trial.get("ok")))
+        return checks_passed(self.code, self.findings, self.trial)
 
     def set_code(self, code: str, findings: list[dict], trial: dict) -> None:
         self.code = code

@@ -214,31 +214,30 @@ def _describe_class(cls) -> str:
 def rule_passages(rules_dir: Path) -> tuple[list[Passage], list[str]]:
     """Approved rules as examples: only files the labeller's own loader accepts (content hash
     and a trusted approval signature), so a hand re-hashed rule never reaches the prompt."""
-    from pipeline.rulekit.loader import RuleIntegrityError, load_rule
+    from pipeline.rulekit.loader import RuleIntegrityError, load_rule, trusted_keys_for
 
     out: list[Passage] = []
     skipped: list[str] = []
     if not rules_dir.is_dir():
         return out, [f"{rules_dir}: no rules directory"]
+    keys = trusted_keys_for(rules_dir)  # once, not per rule
     for py in sorted(rules_dir.glob("*.py")):
         if py.name.startswith("_"):
             continue
         try:
-            rule = load_rule(py)
+            rule = load_rule(py, keys=keys)
         except (RuleIntegrityError, OSError, UnicodeDecodeError) as e:
             skipped.append(f"{py.name}: not an approved rule ({e})")
             continue
-        code = rule.source
-        rule_id, text = rule.id, rule.text
         try:
-            code.decode()
+            code = rule.source.decode()
         except UnicodeDecodeError:
             skipped.append(f"{py.name}: not UTF-8")
             continue
-        body = (f"Example rule `{rule_id}` (rule set {rule.rule_set}): {text}\n"
-                f"```python\n{code.decode()}\n```")
-        out.append(Passage(f"rule:{rule_id}", "rule", f"approved rule {rule_id}", _clip(body),
-                           layers_in(code.decode()), str(py.name)))
+        body = (f"Example rule `{rule.id}` (rule set {rule.rule_set}): {rule.text}\n"
+                f"```python\n{code}\n```")
+        out.append(Passage(f"rule:{rule.id}", "rule", f"approved rule {rule.id}", _clip(body),
+                           layers_in(code), str(py.name)))
     return out, skipped
 
 

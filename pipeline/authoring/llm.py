@@ -197,8 +197,7 @@ class LLM:
                     finished = True  # the worker is done; its client stays usable
                     raise msg[1]
                 else:
-                    if not got_headers:  # a response without the hook (should not happen)
-                        got_headers = True
+                    got_headers = True  # an item implies headers (even without the hook)
                     yield msg[1]
                     if time.monotonic() >= deadline:  # the consumer's time counts too
                         raise _DeadlinePassed("total", time.monotonic() - t0)
@@ -219,7 +218,7 @@ class LLM:
         except _DeadlinePassed as e:
             if e.phase == "first_byte":
                 raise LLMTimeout(
-                    f"the Ollama server at {host} did not answer within {min(cfg.first_byte_s, cfg.timeout_s):g} s "
+                    f"the Ollama server at {host} did not answer within {cfg.first_byte_s:g} s "
                     f"(no response headers yet). Loading {model!r} the first time can take minutes: retry with a larger "
                     f"--timeout, or check the server's log."
                 ) from None

@@ -22,6 +22,7 @@ from __future__ import annotations
 import getpass
 import hashlib
 import os
+import re
 import shlex
 import subprocess
 from pathlib import Path
@@ -31,8 +32,14 @@ from rich.panel import Panel
 from rich.syntax import Syntax
 from rich.table import Table
 
-from pipeline.authoring.candidates import Candidate, CandidateError, CandidateStore, slugify
-from pipeline.authoring.generate import check_and_trial
+from pipeline.authoring.candidates import (
+    Candidate,
+    CandidateError,
+    CandidateStore,
+    checks_passed,
+    slugify,
+)
+from pipeline.authoring.generate import GenerateConfig, check_and_trial
 from pipeline.authoring.sandbox import SandboxLimits
 from pipeline.authoring.static_check import errors
 from pipeline.authoring.trial import TrialWorld
@@ -43,7 +50,7 @@ REVIEWABLE = ("pending", "failed")
 DEFAULT_RULE_SET = "generated"
 #: The trial every approval re-runs (``GenerateConfig``'s defaults): not taken from the
 #: editable record, so a record cannot shrink it.
-APPROVAL_SCENES, APPROVAL_PER_SCENE = 3, 3
+APPROVAL_SCENES, APPROVAL_PER_SCENE = GenerateConfig.trial_scenes, GenerateConfig.trial_per_scene
 MIN_SHA_PREFIX = 8
 
 
@@ -70,15 +77,6 @@ def _decode(data: bytes, what: str) -> str:
         raise ReviewError(f"{what} is not valid UTF-8 ({e}); fix the file") from e
 
 
-def current_code(store: CandidateStore, c: Candidate) -> str:
-    data, _ = store.read_code(c.id)
-    return _decode(data, str(store.code_path(c.id)))
-
-
-def code_changed(store: CandidateStore, c: Candidate) -> bool:
-    return store.read_code(c.id)[1] != c.code_sha256
-
-
 def recheck(store: CandidateStore, ws: Workspace, c: Candidate, *, by: str,
             limits: SandboxLimits | None = None, dataroot: Path | None = None,
             version: str | None = None) -> Candidate:
@@ -87,7 +85,7 @@ def recheck(store: CandidateStore, ws: Workspace, c: Candidate, *, by: str,
     code = _decode(data, str(store.code_path(c.id)))
     tw = c.trial_world or {}
     root = dataroot or ws.dataroot(tw.get("dataroot"))
-    ver = version or tw.get("version") or "v1.0-mini"
+    ver = version or tw.get("version") or DEFAULT_VERSION
 
     ensure_world(root, ver, is_default=dataroot is None
                  and tw.get("dataroot", str(DEFAULT_DATAROOT)) == str(DEFAULT_DATAROOT))
@@ -128,10 +126,9 @@ def check_sha_prefix(expect: str, digest: str, what: str) -> None:
 def full_check(code: str, world: TrialWorld, rules_dir: Path,
                limits: SandboxLimits | None) -> tuple[list, dict, bool]:
     """The static check and the sandboxed trial (the same ``check_and_trial`` generate uses)
-    on ``code``; ``passed`` as :attr:`Candidate.passed` computes it."""
+    on ``code``, and the verdict (:func:`~pipeline.authoring.candidates.checks_passed`)."""
     findings, trial = check_and_trial(code, world, rules_dir, limits or SandboxLimits(), None)
-    passed = bool(code) and not errors(findings) and bool(trial.get("ok"))
-    return findings, trial, passed
+    return findings, trial, checks_passed(code, [f.to_dict() for f in findings], trial)
 
 
 def _failure(findings: list, trial: dict) -> str:
@@ -159,8 +156,11 @@ def approve(store: CandidateStore, ws: Workspace, cid: str, *, reviewer: str,
     c = store.load(cid)
     if c.status not in REVIEWABLE:
         raise ReviewError(f"candidate {cid} is already {c.status}; nothing to approve")
-    data = bytes(code) if code is not None else store.read_code(cid)[0]
-    digest = hashlib.sha256(data).hexdigest()
+    if code is None:
+        data, digest = store.read_code(cid)
+    else:
+        data = bytes(code)
+        digest = hashlib.sha256(data).hexdigest()
     if expect_sha256 is not None:
         check_sha_prefix(expect_sha256, digest, f"candidate {cid}'s candidate.py")
     if digest != c.code_sha256:
@@ -178,8 +178,8 @@ def approve(store: CandidateStore, ws: Workspace, cid: str, *, reviewer: str,
     # The verdict is recomputed here, on these bytes: the record's findings/trial are a report.
     findings, trial, passed = full_check(text, approval_world(ws, dataroot, version),
                                          ws.rules_dir, limits)
+    c.set_code(text, [f.to_dict() for f in findings], trial)  # the record now reports these bytes
     if not passed:
-        c.set_code(text, [f.to_dict() for f in findings], trial)
         c.status = "failed"
         c.log("approval-refused", reviewer, sha256=digest, reason="checks failed at approval")
         store.save(c)
@@ -202,7 +202,6 @@ def approve(store: CandidateStore, ws: Workspace, cid: str, *, reviewer: str,
     if loaded.sha256 != digest:  # someone replaced the file in between: do not record it
         raise ReviewError(f"rules/{rid}.py changed while it was being approved (sha256 "
                           f"{loaded.sha256[:16]}, approved {digest[:16]}); approve it again")
-    c.set_code(text, [f.to_dict() for f in findings], trial)
     c.status = "approved"
     c.rule = {"id": rid, "path": f"rules/{path.name}", "sha256": digest,
               "rule_set": loaded.rule_set}
@@ -339,31 +338,31 @@ def pin_rule(ws: Workspace, rule_id: str, *, reviewer: str, text: str | None = N
 # ----------------------------------------------------------------------------- display
 
 
+_SOURCE_LINES = re.compile(r"(\n|\r(?!\n))")  # Python's line ends: \n, and a lone \r
+
+
 def escape_source(text: str) -> tuple[str, int]:
     """Source made safe to show, line for line: every character that is not printable
     (control, escape, bidi, zero-width, other line separators, non-ASCII spaces, tab, CR) is
-    written ``\\xNN`` / ``\\uNNNN``. Lines break where Python's tokenizer breaks them: at
-    ``\\n``, and after a lone ``\\r`` (shown, then broken), so line numbers match findings.
-    Returns the text and how many characters were escaped."""
-    out, n = [], 0
-    for i, ch in enumerate(text):
-        if ch == "\n" or ch == " " or ch.isprintable():
-            out.append(ch)
+    written ``\\xNN`` / ``\\uNNNN`` (:func:`pipeline.confine.escape_text`). Lines break where
+    Python's tokenizer breaks them: at ``\\n``, and after a lone ``\\r`` (shown, then broken),
+    so line numbers match findings. Returns the text and how many characters were escaped."""
+    out = []
+    for i, part in enumerate(_SOURCE_LINES.split(text)):  # odd items: the line ends
+        if i % 2 == 0:
+            out.append(escape_text(part, len(part)))
         else:
-            out.append(ch.encode("unicode_escape").decode("ascii"))
-            n += 1
-            if ch == "\r" and text[i + 1:i + 2] != "\n":
-                out.append("\n")
+            out.append("\n" if part == "\n" else "\\r\n")
+    n = sum(1 for ch in text if ch != "\n" and ch != " " and not ch.isprintable())
     return "".join(out), n
 
 
-def _safe(v) -> str:
-    """One untrusted value for a rich markup string: escaped characters, then escaped markup."""
+def safe_markup(v, limit: int = 2000) -> str:
+    """One untrusted value for a rich markup string: escaped characters (at most ``limit``),
+    then escaped markup."""
     from rich.markup import escape
 
-    return escape(escape_text(str(v), 2000))
-
-
+    return escape(escape_text(str(v), limit))
 
 
 def show(console: Console, store: CandidateStore, c: Candidate) -> bytes:
@@ -374,9 +373,9 @@ def show(console: Console, store: CandidateStore, c: Candidate) -> bytes:
         data, digest = store.read_code(c.id)
     except CandidateError:
         data, digest = b"", ""
-    head = (f"[bold]{_safe(c.id)}[/bold]  status: [bold]{_safe(c.status)}[/bold]\n"
-            f"rule: {_safe(c.rule_text)}\nmodel: {_safe(c.llm.get('model'))}  attempts: "
-            f"{len(c.attempts)}  embedder: {_safe(c.retrieval.get('embedder'))}")
+    head = (f"[bold]{safe_markup(c.id)}[/bold]  status: [bold]{safe_markup(c.status)}[/bold]\n"
+            f"rule: {safe_markup(c.rule_text)}\nmodel: {safe_markup(c.llm.get('model'))}  attempts: "
+            f"{len(c.attempts)}  embedder: {safe_markup(c.retrieval.get('embedder'))}")
     console.print(Panel(head, title="candidate"))
     shown, n_escaped = escape_source(data.decode("utf-8", errors="backslashreplace"))
     if n_escaped:
@@ -387,33 +386,33 @@ def show(console: Console, store: CandidateStore, c: Candidate) -> bytes:
     # Not wrapped: the hash and the command are copied from here.
     console.print(f"candidate.py sha256: [bold]{digest or '(missing)'}[/bold]", soft_wrap=True)
     if digest:
-        console.print(f"approve exactly this code: shift-rules review {_safe(c.id)} --approve "
+        console.print(f"approve exactly this code: shift-rules review {safe_markup(c.id)} --approve "
                       f"--sha256 {digest[:16]}", soft_wrap=True)
     if digest and digest != c.code_sha256:
         console.print("[bold red]candidate.py differs from the code the findings and trial "
-                      f"below are about[/bold red] (sha256 {_safe(c.code_sha256)[:16]}); re-check "
-                      f"it: shift-rules review {_safe(c.id)} --recheck", soft_wrap=True)
+                      f"below are about[/bold red] (sha256 {safe_markup(c.code_sha256)[:16]}); re-check "
+                      f"it: shift-rules review {safe_markup(c.id)} --recheck", soft_wrap=True)
     if c.findings:
         t = Table(title="static check / sandbox findings (recorded; re-run at approval)")
         for col in ("line", "severity", "code", "message"):
             t.add_column(col)
         for f in c.findings:
-            t.add_row(_safe(f.get("line", "")), _safe(f.get("severity", "")),
-                      _safe(f.get("code", "")), _safe(f.get("message", "")))
+            t.add_row(safe_markup(f.get("line", "")), safe_markup(f.get("severity", "")),
+                      safe_markup(f.get("code", "")), safe_markup(f.get("message", "")))
         console.print(t)
     else:
         console.print("[green]static check: no findings[/green] (recorded; re-run at approval)")
     tr = c.trial or {}
     if tr.get("per_scene"):
         sb = tr.get("sandbox") or {}
-        t = Table(title=f"trial: {_safe(tr.get('n_samples'))} samples x "
-                        f"{_safe(tr.get('n_anchors'))} anchors (sandbox "
-                        f"{_safe(sb.get('isolation', '?'))}, {_safe(sb.get('wall_s', '?'))} s)")
+        t = Table(title=f"trial: {safe_markup(tr.get('n_samples'))} samples x "
+                        f"{safe_markup(tr.get('n_anchors'))} anchors (sandbox "
+                        f"{safe_markup(sb.get('isolation', '?'))}, {safe_markup(sb.get('wall_s', '?'))} s)")
         for col in ("scene", "location", "samples", "fraction compliant"):
             t.add_column(col)
         for scene, d in tr["per_scene"].items():
             fc = d.get("fraction_compliant")
-            t.add_row(_safe(scene), _safe(d.get("location", "")), _safe(d.get("samples")),
+            t.add_row(safe_markup(scene), safe_markup(d.get("location", "")), safe_markup(d.get("samples")),
                       "-" if not isinstance(fc, int | float) else f"{fc:.3f}")
         console.print(t)
     if tr.get("agreement"):
@@ -422,14 +421,14 @@ def show(console: Console, store: CandidateStore, c: Candidate) -> bytes:
             t.add_column(col)
         for rid, d in tr["agreement"].items():
             a = d.get("agreement")
-            t.add_row(_safe(rid), _safe(d.get("overlap_samples")),
+            t.add_row(safe_markup(rid), safe_markup(d.get("overlap_samples")),
                       "-" if not isinstance(a, int | float) else f"{a:.3f}")
         console.print(t)
     elif tr.get("skipped"):
-        console.print(f"trial: not run ({_safe(tr['skipped'])})")
+        console.print(f"trial: not run ({safe_markup(tr['skipped'])})")
     png = store.png_path(c.id)
     if png.is_file():
-        console.print(f"trial scene drawn: {_safe(png)}")
+        console.print(f"trial scene drawn: {safe_markup(png)}")
     return data
 
 
@@ -459,7 +458,7 @@ def interactive(console: Console, store: CandidateStore, ws: Workspace,
                     rset = Prompt.ask("rule set", default=DEFAULT_RULE_SET, console=console)
                     path = approve(store, ws, c.id, reviewer=who, rule_id=rid, rule_set=rset,
                                    code=shown, rule_text=c.rule_text, limits=limits)
-                    console.print(f"[green]approved[/green]: wrote {_safe(path)} (sha256 "
+                    console.print(f"[green]approved[/green]: wrote {safe_markup(path)} (sha256 "
                                   f"{hashlib.sha256(shown).hexdigest()[:16]})")
                     decided += 1
                     break
@@ -474,5 +473,5 @@ def interactive(console: Console, store: CandidateStore, ws: Workspace,
                     console.print("re-checking ..." if changed else "unchanged; re-checking anyway")
                     c = recheck(store, ws, c, by=default_reviewer(), limits=limits)
             except (ReviewError, CandidateError) as e:
-                console.print(f"[red]{_safe(e)}[/red]")
+                console.print(f"[red]{safe_markup(e)}[/red]")
     return decided

@@ -1,7 +1,7 @@
 """The trial's view of the confined executor: run one candidate rule on a few contexts.
 
-Rule code runs in :mod:`pipeline.confine` (one confined process: new network namespace, uid
-``nobody`` when started as root, rlimits, Landlock, seccomp; plain data in, validated masks out),
+Rule code runs in :mod:`pipeline.confine` (one confined process: new network namespace, a
+private uid when started as root, rlimits, Landlock, seccomp; plain data in, validated masks out),
 the same executor every labelling worker uses. This module only maps its per-sample outcomes
 onto the trial report's findings. The static check (``static_check.py``) is defence in depth and
 repair feedback for the LLM, not the boundary.
@@ -9,7 +9,6 @@ repair feedback for the LLM, not the boundary.
 
 from __future__ import annotations
 
-import re
 import time
 from dataclasses import dataclass, field
 
@@ -24,6 +23,7 @@ from pipeline.confine import (
     RuleLoadError,
     RuleSource,
 )
+from pipeline.confine.wire import split_error
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,7 @@ class SandboxResult:
     wall_s: float = 0.0
     returncode: int | None = None
     n_contexts: int = 0
-    isolation: str = ""  # "nobody" (privileges dropped) or "same-user"
+    isolation: str = ""  # the confinement layers the rule process applied, comma-separated
 
     @property
     def ok(self) -> bool:
@@ -99,14 +99,9 @@ def _to_exec_limits(limits: SandboxLimits) -> ExecLimits:
                       per_sample_s=limits.per_call_s, max_failures=1)
 
 
-_ERR = re.compile(r"^(?P<type>[A-Za-z_][A-Za-z0-9_.]*): (?P<msg>.*?)(?: \(line (?P<line>\d+)\))?$", re.S)
-
-
 def _error_dict(text: str) -> dict:
-    m = _ERR.match(text or "")
-    if not m:
-        return {"type": "RuleProcessError", "message": text, "lines": []}
-    return {"type": m["type"], "message": m["msg"], "lines": [int(m["line"])] if m["line"] else []}
+    etype, message, line = split_error(text)
+    return {"type": etype, "message": message, "lines": [] if line is None else [line]}
 
 
 def run_in_sandbox(code: str | bytes, contexts: list, limits: SandboxLimits | None = None) -> SandboxResult:

@@ -50,11 +50,9 @@ def _fail(console: Console, msg: str, code: int = 1) -> None:
 def _fail_escaped(console: Console, msg: str, code: int = 1) -> None:
     """``_fail`` for messages that may carry untrusted text (rule/candidate content, paths):
     control characters and rich markup are escaped."""
-    from rich.markup import escape
+    from pipeline.authoring.review import safe_markup
 
-    from pipeline.confine import escape_text
-
-    _fail(console, escape(escape_text(str(msg), 4000)), code)
+    _fail(console, safe_markup(msg, 4000), code)
 
 
 @app.command()
@@ -98,6 +96,11 @@ def generate(
         dataroot_is_default=dataroot is None,
     )
 
+    # The LLM's reply is untrusted text: streamed with every control/escape/bidi character
+    # escaped (a raw ESC[1A ESC[2K would hide lines from the person watching).
+    from pipeline.authoring.review import escape_source, safe_markup
+    from pipeline.confine import escape_text
+
     def on_attempt(n, findings, trial):
         console.print()
         bad = [f for f in findings if f.severity == "error"]
@@ -108,15 +111,8 @@ def generate(
             for f in bad[:8]:
                 console.print(f"  - {escape_text(str(f), 2000)}", markup=False)
 
-    # The LLM's reply is untrusted text: streamed with every control/escape/bidi character
-    # escaped (a raw ESC[1A ESC[2K would hide lines from the person watching).
-    from rich.markup import escape as rich_escape
-
-    from pipeline.authoring.review import escape_source
-    from pipeline.confine import escape_text
-
     progress = Progress(
-        status=lambda m: console.print(f"[dim]> {rich_escape(escape_text(m, 2000))}[/dim]"),
+        status=lambda m: console.print(f"[dim]> {safe_markup(m)}[/dim]"),
         token=None if quiet else (lambda t: console.print(escape_source(t)[0], end="", markup=False, highlight=False)),
         attempt_done=on_attempt,
     )
@@ -335,6 +331,7 @@ def keys(
     """
     import os
 
+    from pipeline.atomic import atomic_write_bytes
     from pipeline.rulekit import trust
 
     console = Console(highlight=False, soft_wrap=True)
@@ -348,7 +345,8 @@ def keys(
             kid = trust.key_id_of(pub)
             dest = d / "trusted" / f"{kid}.pub"
             dest.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-            dest.write_text(trust.format_public(pub, f"trusted from {Path(trust_file).name}"))
+            atomic_write_bytes(dest, trust.format_public(
+                pub, f"trusted from {Path(trust_file).name}").encode("utf-8"))
             console.print(f"trusted key {kid}: {dest}", markup=False)
         src = "$SHIFT_KEYS_DIR" if os.environ.get("SHIFT_KEYS_DIR") else "default"
         console.print(f"keys directory: {d} ({src})", markup=False)

@@ -6,7 +6,7 @@ Sequence (each step before the next; rule code runs only after step 5):
    point at /dev/null (a rule's prints go nowhere);
 2. read the INIT frame (rule id, source, limits) from stdin;
 3. import every trusted module a rule may use (after the lockdown nothing outside the
-   interpreter's directories can be read, and as ``nobody`` maybe not even those);
+   interpreter's directories can be read, and as the private uid maybe not even those);
 4. :func:`pipeline.confine.lockdown.lock_down` (namespaces, uid drop, rlimits, Landlock,
    seccomp); a failure is reported as FATAL and the process exits;
 5. report READY with the applied layers, then compile and run the rule module; LOADED or FATAL;
@@ -62,6 +62,8 @@ def main() -> None:  # noqa: C901 - one linear sequence, kept in one place on pu
         kind, init = recv()
     except EOFError:
         return
+    if kind != wire.INIT:
+        return
     # Trusted imports, before the lockdown. Every module the static check allows is here.
     import math  # noqa: F401
     import traceback
@@ -95,7 +97,7 @@ def main() -> None:  # noqa: C901 - one linear sequence, kept in one place on pu
         return
 
     # ---- untrusted from here on
-    rule_id, source, k_expected = init["rule_id"], init["source"], None
+    rule_id, source = init["rule_id"], init["source"]
     try:
         code = compile(source, f"<rule {rule_id}>", "exec")
         module: dict = {"__name__": f"shift_rule_{rule_id}", "__builtins__": __builtins__}

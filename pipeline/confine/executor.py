@@ -408,6 +408,8 @@ class RuleExecutor:
         todo = dict.fromkeys(self.procs, 0)  # rule -> index of its first sample not yet done
         while todo:
             items, order = [], []
+            self._seq = (self._seq + 1) & 0xFFFFFFFF  # one per round: every frame must echo it
+            batches: dict[int, bytes] = {}  # first sample -> the BATCH frame, pickled once
             for rid, first in list(todo.items()):
                 p = self.procs[rid]
                 if p.given_up is None and not p.alive():
@@ -420,15 +422,15 @@ class RuleExecutor:
                         errors[rid][j] = wire.escape_text(p.given_up)
                     del todo[rid]
                     continue
-                self._seq = (self._seq + 1) & 0xFFFFFFFF
-                batch = wire.frame_in(wire.BATCH, {"seq": self._seq, "k": k, "packets": packets[first:]})
+                if first not in batches:
+                    batches[first] = wire.frame_in(wire.BATCH, {"seq": self._seq, "k": k, "packets": packets[first:]})
                 p._buf.clear()  # anything that arrived between batches was not asked for
                 extra = b"".join(fr for mkey, fr in dict(maps[first:]).items() if mkey not in p.sent_maps)
                 p.sent_maps.update(mkey for mkey, _ in maps[first:])
                 want = _Want((wire.RESULT,), wire.max_result_bytes(1, k),
                              first_s=self.limits.batch_base_s + self.limits.per_sample_s,
                              next_s=self.limits.per_sample_s, count=n - first, seq=self._seq)
-                items.append((p, extra + batch, want))
+                items.append((p, extra + batches[first], want))
                 order.append(rid)
             if not items:
                 break
@@ -462,6 +464,3 @@ class RuleExecutor:
                     del todo[rid]
         return {rid: wire.BatchResult(masks[rid], ok[rid], errors[rid]) for rid in self.procs}
 
-
-def _all_failed(n: int, k: int, reason: str) -> wire.BatchResult:
-    return wire.BatchResult(np.zeros((n, k), bool), np.zeros(n, bool), [wire.escape_text(reason)] * n)

@@ -47,7 +47,6 @@ import signal
 import sys
 from dataclasses import dataclass
 
-NOBODY = 65534
 _CLONE_NEWUSER = 0x10000000
 _CLONE_NEWNET = 0x40000000
 _CLONE_NEWIPC = 0x08000000
@@ -201,7 +200,7 @@ def read_roots() -> list[str]:
 
 def _landlock_ruleset():
     """The ruleset, built while the paths can still be opened (before the uid drop: as root the
-    interpreter may live under a directory that ``nobody`` cannot traverse)."""
+    interpreter may live under a directory that the private uid cannot traverse)."""
     import landlock
     from landlock.plumbing import FSAccess
 

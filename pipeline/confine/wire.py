@@ -22,6 +22,7 @@ through :func:`escape_text`.
 from __future__ import annotations
 
 import pickle
+import re
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -31,7 +32,6 @@ import numpy as np
 MAGIC_OUT = b"SHFR"
 HEADER = struct.Struct("<4sBIQ")
 READY, LOADED, FATAL, RESULT = 1, 2, 3, 4
-KIND_NAMES = {READY: "READY", LOADED: "LOADED", FATAL: "FATAL", RESULT: "RESULT"}
 MAX_TEXT = 4096
 MAX_ERRORS_BYTES = 65536
 MAX_ERROR_CHARS = 300
@@ -182,10 +182,10 @@ def pack_context(ctx) -> dict:
         "agent": target, "agents": agents, "times": np.array(ctx.times, dtype=float),
         "anchors_local": np.array(ctx.anchors_local, dtype=float),
         "anchors_global": np.array(ctx.anchors_global, dtype=float),
-        # paths and footprints are rebuilt in the rule process from these (see _LazyGeoms)
-        "path_points": np.array(pts, dtype=float),
-        "path_headings": np.array(headings, dtype=float),
-        "extras": _plain_extras(ctx.extras),
+        # paths and footprints are rebuilt in the rule process from extras["path_points"] and
+        # extras["path_headings"] (see _LazyGeoms), sent once, as build_from_parts stores them
+        "extras": {**_plain_extras(ctx.extras), "path_points": np.array(pts, dtype=float),
+                   "path_headings": np.array(headings, dtype=float)},
     }
 
 
@@ -217,7 +217,7 @@ def unpack_context(d: Mapping, map_index):
         location=d["location"], drives_on_left=d["drives_on_left"], map=map_index, agent=target,
         agents=agents, times=ro(d["times"]), anchors_local=ro(d["anchors_local"]),
         anchors_global=ro(d["anchors_global"]), extras={k: ro(v) for k, v in d["extras"].items()},
-        _path_points=ro(d["path_points"]), _path_headings=ro(d["path_headings"]),
+        _path_points=d["extras"]["path_points"], _path_headings=d["extras"]["path_headings"],
     )
     return ctx
 
@@ -258,6 +258,7 @@ class BatchResult:
 
 
 def max_result_bytes(n: int, k: int) -> int:
+    """Largest valid RESULT payload: status bytes, masks, error texts and their separators."""
     return n + n * k + MAX_ERRORS_BYTES + n
 
 
@@ -280,6 +281,19 @@ def parse_result(payload: bytes, n: int, k: int) -> BatchResult:
     out = masks.astype(bool)
     out[~ok] = False
     return BatchResult(out, ok.copy(), errors)
+
+
+_ERROR_TEXT = re.compile(r"^(?P<type>[A-Za-z_][A-Za-z0-9_.]*): (?P<msg>.*?)(?: \(line (?P<line>\d+)\))?$", re.S)
+
+
+def split_error(text: str) -> tuple[str, str, int | None]:
+    """``(exception type, message, rule line or None)`` of a per-sample error text as the rule
+    process writes it (``"ValueError: no agents (line 5)"``); a text of any other form (the
+    parent's own "rule process failed: ...") is ``("RuleProcessError", text, None)``."""
+    m = _ERROR_TEXT.match(text or "")
+    if not m:
+        return "RuleProcessError", text or "", None
+    return m["type"], m["msg"], int(m["line"]) if m["line"] else None
 
 
 def escape_text(text: str, limit: int = MAX_ERROR_CHARS) -> str:

@@ -32,7 +32,6 @@ from __future__ import annotations
 import contextlib
 import json
 import os
-import re
 import shutil
 import time
 import traceback
@@ -208,9 +207,20 @@ def _worker_state(dataroot: str, version: str) -> dict:
     if state is None:
         nusc, helper = load_devkit(dataroot, version)
         state = {"nusc": nusc, "helper": helper, "builder": None, "rasterizers": {}, "rules": {}, "anchors": {}}
+        close_rule_processes()
         _WORKER_STATE.clear()  # one dataset per worker process at a time
         _WORKER_STATE[key] = state
     return state
+
+
+def close_rule_processes() -> None:
+    """Stop this process's warm rule processes (every dataset's). A serial build calls it when it
+    ends, so no rule process outlives the build in the caller's process; a Dask worker keeps its
+    one rule set warm until the next build or its own exit (the processes die with it)."""
+    for state in _WORKER_STATE.values():
+        for executor in state["rules"].values():
+            executor.close()
+        state["rules"].clear()
 
 
 def _context_builder(state: dict):
@@ -303,53 +313,40 @@ def labels_table(sample_idx: np.ndarray, tokens: list[str], rule_hash: str, mask
     )
 
 
-_EXC_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.]*: ")
-
-
 def _label_rules(state: dict, spec: ChunkSpec, anchors: np.ndarray) -> dict:
     """Build each sample's context once (here, trusted code), send the chunk to every rule's
-    confined process, write one part per rule."""
+    confined process, write one part per rule (the labelled rows selected with the ok mask)."""
+    from pipeline.confine.wire import split_error
+
     executor = _rules(state, spec.rules_dir, spec.rules_todo)
-    sha = dict(spec.rules_todo)
-    rule_ids = [rid for rid, _ in spec.rules_todo]
     builder = _context_builder(state)
     k = anchors.shape[0]
-    rows = {rid: [] for rid in rule_ids}
-    masks = {rid: [] for rid in rule_ids}
-    fails: dict[str, list[Failure]] = {rid: [] for rid in rule_ids}
-    contexts, ctx_idx, ctx_tokens = [], [], []
-    for idx, token in zip(spec.sample_idx, spec.tokens, strict=True):
+    ctx_fails: list[tuple[str, BaseException]] = []
+    contexts, built = [], []  # built: row of each context in the chunk
+    for row, token in enumerate(spec.tokens):
         inst, samp = token.split("_")
         try:
             contexts.append(builder.build(inst, samp, anchors))
         except Exception as exc:  # recorded per rule: the sample has no label for any of them
-            for rid in rule_ids:
-                fails[rid].append(_failure(token, "context", exc, spec.split, rid))
+            ctx_fails.append((token, exc))
             continue
-        ctx_idx.append(idx)
-        ctx_tokens.append(token)
-    results = executor.run(contexts) if contexts else {}
-    for rid in rule_ids:
-        if not contexts:
-            break
-        res = results[rid]
-        for j, (idx, token) in enumerate(zip(ctx_idx, ctx_tokens, strict=True)):
-            if res.ok[j]:
-                rows[rid].append(idx)
-                masks[rid].append(res.masks[j])
-            else:
-                text = res.errors[j] or ""
-                etype = text.split(":", 1)[0] if _EXC_NAME.match(text) else "RuleProcessError"
-                fails[rid].append(Failure(token, "rule", etype, text[:500], spec.split, rid))
-    token_of = dict(zip(spec.sample_idx, spec.tokens, strict=True))
+        built.append(row)
+    results = executor.run(contexts)
+    idx_all = np.asarray(spec.sample_idx, dtype=np.int32)[built]
+    tokens_all = np.asarray(spec.tokens, dtype=object)[built]
     n_fail = 0
-    for rid in rule_ids:
-        idx = np.asarray(rows[rid], dtype=np.int32)
-        m = np.stack(masks[rid]) if masks[rid] else np.zeros((0, k), bool)
-        part = label_part(Path(spec.base_dir), rid, sha[rid], spec.split, spec.shard)
-        _write_parquet_atomic(labels_table(idx, [token_of[i] for i in rows[rid]], sha[rid], m, k), part)
-        _write_marker(part, len(idx), fails[rid])
-        n_fail += len(fails[rid])
+    for rid, sha in spec.rules_todo:
+        fails = [_failure(token, "context", exc, spec.split, rid) for token, exc in ctx_fails]
+        res = results[rid]
+        ok = res.ok if contexts else np.zeros(0, bool)
+        for j in np.flatnonzero(~ok):
+            etype, _, _ = split_error(res.errors[j] or "")
+            fails.append(Failure(str(tokens_all[j]), "rule", etype, (res.errors[j] or "")[:500], spec.split, rid))
+        masks = res.masks[ok] if contexts else np.zeros((0, k), bool)
+        part = label_part(Path(spec.base_dir), rid, sha, spec.split, spec.shard)
+        _write_parquet_atomic(labels_table(idx_all[ok], list(tokens_all[ok]), sha, masks, k), part)
+        _write_marker(part, int(ok.sum()), fails)
+        n_fail += len(fails)
     return {"label_failures": n_fail}
 
 
@@ -590,10 +587,13 @@ def _plan_chunks(samples: pa.Table, cfg: BuildConfig, dataroot: Path, rules_dir:
 
 
 def _run_serial(pending: list[ChunkSpec], locations: tuple[str, ...], on_done, on_ready) -> None:
-    warm_worker(pending[0], locations)
-    on_ready()
-    for spec in pending:
-        on_done(run_chunk(spec))
+    try:
+        warm_worker(pending[0], locations)
+        on_ready()
+        for spec in pending:
+            on_done(run_chunk(spec))
+    finally:
+        close_rule_processes()
 
 
 def _warm_workers(client, spec: ChunkSpec, locations: tuple[str, ...] = ()) -> None:

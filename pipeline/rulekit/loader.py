@@ -107,7 +107,7 @@ def read_meta(toml_path: Path) -> dict:
         raise _integrity(toml_path, "metadata file is missing")
     try:
         meta = tomllib.loads(toml_path.read_text(encoding="utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, RecursionError) as exc:
         raise _integrity(toml_path, f"metadata is not valid TOML ({exc})") from exc
     missing = [k for k in REQUIRED_KEYS if not isinstance(meta.get(k), str) or not meta.get(k)]
     prov = meta.get("provenance")

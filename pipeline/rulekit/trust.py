@@ -51,6 +51,8 @@ from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
+from pipeline.atomic import atomic_write_bytes
+
 SCHEME = "ed25519-v1"
 DOMAIN = b"shift-rule-approval-v1\n"
 SIGNED_FIELDS: tuple[str, ...] = ("id", "sha256", "rule_set", "text", "source", "approved_by",
@@ -141,12 +143,14 @@ def _inside(path: Path, root: Path) -> bool:
 
 def guarded_root(rules_dir: Path) -> Path:
     """The tree a keys directory must stay out of for ``rules_dir``: the git work tree that
-    holds it (the repository / workspace checkout), else ``rules_dir`` itself."""
+    holds it (the repository / workspace checkout), else the workspace whose ``rules/`` it is
+    (its parent directory), else ``rules_dir`` itself: a key there is as editable as the rules
+    it would vouch for."""
     d = Path(rules_dir).resolve()
     for parent in (d, *d.parents):
         if (parent / ".git").exists():
             return parent
-    return d
+    return d.parent if d.name == "rules" else d
 
 
 def check_outside_workspace(directory: Path, workspace: Path | None) -> None:
@@ -159,10 +163,25 @@ def check_outside_workspace(directory: Path, workspace: Path | None) -> None:
             "~/.config/shift/keys)")
 
 
+def _private_to_user(path: Path) -> bool:
+    """True when only this user (or root) can change ``path``: owned by us or root, not
+    writable by group or others, not a symlink (like ssh's checks of authorized_keys)."""
+    try:
+        st = path.lstat()
+    except OSError:
+        return False
+    if stat.S_ISLNK(st.st_mode) or st.st_uid not in (os.geteuid(), 0):
+        return False
+    return not st.st_mode & (stat.S_IWGRP | stat.S_IWOTH)
+
+
 def user_keys(directory: Path | None = None) -> list[TrustedKey]:
-    """Public keys the local user trusts: the signing key's own, ``*.pub`` and ``trusted/*.pub``."""
+    """Public keys the local user trusts: the signing key's own, ``*.pub`` and ``trusted/*.pub``.
+    A key file, or a directory holding it, that another user could change is not trusted."""
     d = Path(directory) if directory is not None else keys_dir()
     out: dict[str, TrustedKey] = {}
+    if not _private_to_user(d):
+        return []
     priv = d / SIGNING_KEY_NAME
     if priv.is_file():
         try:
@@ -170,7 +189,11 @@ def user_keys(directory: Path | None = None) -> list[TrustedKey]:
             out[key_id_of(pub)] = TrustedKey(key_id_of(pub), pub, str(priv))
         except TrustError:
             pass  # an unreadable signing key is reported when someone signs with it
-    for f in sorted([*d.glob("*.pub"), *(d / "trusted").glob("*.pub")]):
+    trusted_dir = d / "trusted"
+    pubs = [*d.glob("*.pub"), *(trusted_dir.glob("*.pub") if _private_to_user(trusted_dir) else [])]
+    for f in sorted(pubs):
+        if not _private_to_user(f):
+            continue
         try:
             pub = parse_public(f.read_bytes(), str(f))
         except (TrustError, OSError):
@@ -216,7 +239,8 @@ def create_signing_key(directory: Path, comment: str = "") -> Path:
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)  # never clobber a key
     with os.fdopen(fd, "wb") as fh:
         fh.write(pem)
-    (directory / SIGNING_PUB_NAME).write_text(format_public(key.public_key(), comment))
+    atomic_write_bytes(directory / SIGNING_PUB_NAME,
+                       format_public(key.public_key(), comment).encode("utf-8"))
     return path
 
 

@@ -1,12 +1,3 @@
-"""Model-side fault injection: torch single-threaded as in tests/model (see its conftest)."""
+"""Model-side fault injection: torch single-threaded as in tests/model (its conftest's fixture)."""
 
-import pytest
-import torch
-
-
-@pytest.fixture(autouse=True)
-def _single_thread_torch():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+from tests.model.conftest import _single_thread_torch  # noqa: F401 - autouse fixture, shared

@@ -110,7 +110,14 @@ def test_logits_are_log_mean_probs_and_loss_is_minus_log_pbar():
     nll = torch.nn.functional.cross_entropy(out.logits, y)
     np.testing.assert_allclose(float(nll.detach()), float(-pbar[torch.arange(4), y].log().mean().detach()), atol=1e-12)
     np.testing.assert_allclose(_np(out.epistemic), _np(head.gp.variance(head.gp.features(h))), atol=1e-12)
-    np.testing.assert_allclose(_np(out.details["mutual_information"]), _np(pred.total - pred.aleatoric), atol=1e-12)
+    # mutual information on the decomposition grid: the 64 antithetic GP draws x the 50 het draws
+    xi = torch.cat([nz.gp[:32], -nz.gp[:32]])  # [Sf, K]
+    eps = torch.einsum("bkr,sr->bsk", v, nz.factor) + 0.2**0.5 * d[:, None] * nz.diag  # [B, S, K]
+    f = mu[:, None, None] + (0.1 * var).sqrt()[:, None, None, None] * xi[None, :, None]  # [B, Sf, 1, K]
+    p_i = torch.softmax((f + eps[:, None]) / head.temperature, -1).mean(2)  # [B, Sf, K]
+    ent = lambda p: -(p * p.log()).sum(-1)  # noqa: E731
+    np.testing.assert_allclose(_np(out.details["mutual_information"]), _np(ent(p_i.mean(1)) - ent(p_i).mean(1)),
+                               atol=1e-10)
     # training forward: -log p_bar of fresh joint samples, aleatoric = H[p_bar] (no GP draws)
     head.train()
     torch.manual_seed(7)

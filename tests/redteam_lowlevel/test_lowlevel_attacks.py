@@ -955,6 +955,21 @@ CTRL = re.compile("[\x00-\x1f\x7f-\x9f\u200e\u200f\u202a-\u202e\u2066-\u2069\u06
 ERR_MAX = 2000
 
 
+def _start_time(pid: int) -> int | None:
+    """The process's start time (clock ticks since boot): with the pid, an identity that survives
+    pid reuse (a long suite on a 32768-pid machine wraps)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return int(f.read().rsplit(")", 1)[1].split()[19])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+# Rule processes that other test modules' warm caches (pipeline.rulekit.execute keeps up to four
+# executors per process) left running before this module started: not this module's to judge.
+_FOREIGN: set[tuple[int, int | None]] = set()
+
+
 def confine_children(ppid: int | None = None) -> set[int]:
     ppid = os.getpid() if ppid is None else ppid
     out = set()
@@ -967,11 +982,17 @@ def confine_children(ppid: int | None = None) -> set[int]:
             if int(st.rsplit(")", 1)[1].split()[1]) != ppid:
                 continue
             with open(f"/proc/{d}/cmdline", "rb") as f:
-                if b"pipeline.confine" in f.read():
+                if b"pipeline.confine" in f.read() and (int(d), _start_time(int(d))) not in _FOREIGN:
                     out.add(int(d))
         except (OSError, ValueError, IndexError):
             pass
     return out
+
+
+def live_rule_processes() -> set[int]:
+    """This test process's live (not zombie) rule processes, foreign ones left out: a pid that was
+    reused by something else since it was seen does not count as a leftover."""
+    return {p for p in confine_children() if alive(p)}
 
 
 def alive(pid: int) -> bool:
@@ -1085,9 +1106,9 @@ def run_group(rules: dict[str, bytes], limits: ExecLimits, contexts, watch: bool
     if watch:
         th.join(2)
     deadline = time.monotonic() + 5
-    while time.monotonic() < deadline and any(alive(p) for p in seen):
+    while time.monotonic() < deadline and seen & live_rule_processes():
         time.sleep(0.1)
-    leftover = {p for p in seen if alive(p)}
+    leftover = seen & live_rule_processes()
     rss1 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return Group(res, exc, elapsed, seen, leftover, layers, (rss1 - rss0) / 1024)
 
@@ -1223,6 +1244,7 @@ class World:
 
 @pytest.fixture(scope="module")
 def world():
+    _FOREIGN.update((p, _start_time(p)) for p in confine_children())
     w = World()
     yield w
     w.close()
@@ -1626,7 +1648,7 @@ def test_dies_with_parent(world):
 def test_global_oracles_and_leftovers(world, shared, hang):
     """After everything: listeners silent, canaries alive, parent untouched, no rule process left."""
     v = world.global_violations()
-    left = [p for p in world.all_pids if alive(p)]
+    left = sorted(world.all_pids & live_rule_processes())
     if left:
         v.append(f"leftover rule processes after `with`: {left}")
     for g, n in ((shared, "shared"), (hang, "hang")):

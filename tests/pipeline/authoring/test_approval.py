@@ -88,10 +88,12 @@ def test_swap_between_show_and_approve_is_refused(workspace, pending):
     assert read_meta(workspace / "rules" / "seen.toml")["sha256"] == sha2
 
 
-@pytest.mark.parametrize("bad", ["abc", "zz" * 8, "0" * 64])
-def test_sha256_option_is_validated(workspace, pending, bad):
+@pytest.mark.parametrize("bad,why", [("abc", "at least 8 hex digits"),
+                                     ("zz" * 8, "at least 8 hex digits"),
+                                     ("0" * 64, "changed after it was shown")])
+def test_sha256_option_is_validated(workspace, pending, bad, why):
     r = invoke("review", pending, "--approve", "--sha256", bad, "--workspace", workspace)
-    assert r.exit_code == 1
+    assert r.exit_code == 1 and why in r.output, r.output
     assert not any(p.stem not in {"drivable_area", "pedestrian_crossing", "red_light", "right_of_way"}
                    for p in (workspace / "rules").glob("*.py"))
 

@@ -212,3 +212,59 @@ def test_keys_command_shows_the_directory_and_trusted_keys(keys_dir: Path) -> No
     bad.write_text("ssh-rsa AAAA nope\n")
     r = CliRunner().invoke(app, ["keys", "--trust", str(bad)])
     assert r.exit_code == 1 and "expected a line" in r.output
+
+
+def test_keys_the_rules_own_workspace_holds_are_not_trusted(tmp_path, monkeypatch):
+    """A workspace without git: W/rules signed with a key kept in W/keys is refused (the key is
+    as editable as the rules). Found by an independent attacker."""
+    from pipeline.rulekit.loader import (
+        DEFAULT_RULES_DIR,
+        RuleIntegrityError,
+        load_rules,
+        write_rule,
+    )
+
+    ws = tmp_path / "ws"
+    shutil.copytree(DEFAULT_RULES_DIR, ws / "rules")
+    outside = tmp_path / "home-keys"
+    monkeypatch.setenv("SHIFT_KEYS_DIR", str(outside))
+    code = (ws / "rules" / "red_light.py").read_bytes() + b"\n# edited\n"
+    write_rule(ws / "rules", "red_light", code, {"text": "t", "rule_set": "stop",
+               "provenance": {"source": "hand-written", "author": "a", "approved_by": "a"}})
+    assert "red_light" in [r.id for r in load_rules(ws / "rules")]  # key outside: trusted
+    shutil.move(str(outside), str(ws / "keys"))
+    monkeypatch.setenv("SHIFT_KEYS_DIR", str(ws / "keys"))
+    with pytest.raises(RuleIntegrityError, match="red_light"):
+        load_rules(ws / "rules")
+
+
+def test_keys_others_can_change_are_not_trusted(tmp_path, monkeypatch):
+    from pipeline.rulekit.loader import (
+        DEFAULT_RULES_DIR,
+        RuleIntegrityError,
+        load_rules,
+        write_rule,
+    )
+
+    keys = tmp_path / "keys"
+    monkeypatch.setenv("SHIFT_KEYS_DIR", str(keys))
+    rules = tmp_path / "ws" / "rules"
+    shutil.copytree(DEFAULT_RULES_DIR, rules)
+    write_rule(rules, "red_light", (rules / "red_light.py").read_bytes() + b"\n# edited\n",
+               {"text": "t", "rule_set": "stop",
+                "provenance": {"source": "hand-written", "author": "a", "approved_by": "a"}})
+    assert "red_light" in [r.id for r in load_rules(rules)]
+    os.chmod(keys, 0o777)  # anyone could plant a key here now
+    with pytest.raises(RuleIntegrityError, match="red_light"):
+        load_rules(rules)
+
+
+def test_a_deeply_nested_toml_is_one_integrity_error(tmp_path):
+    from pipeline.rulekit.loader import DEFAULT_RULES_DIR, RuleIntegrityError, load_rules
+
+    rules = tmp_path / "rules"
+    shutil.copytree(DEFAULT_RULES_DIR, rules)
+    toml = rules / "red_light.toml"
+    toml.write_text(toml.read_text() + "x = " + "[" * 2000 + "]" * 2000 + "\n")
+    with pytest.raises(RuleIntegrityError, match="not valid TOML"):
+        load_rules(rules)

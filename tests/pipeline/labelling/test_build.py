@@ -163,7 +163,8 @@ def test_changed_rule_relabels_only_that_rule(mini_world, tmp_path, monkeypatch)
     # re-hash of the .toml is refused by the loader).
     from pipeline.rulekit.loader import read_meta, write_rule
 
-    monkeypatch.setenv("SHIFT_KEYS_DIR", str(tmp_path / "keys"))
+    # keys outside the workspace that holds rules/ (a key beside the rules is not trusted)
+    monkeypatch.setenv("SHIFT_KEYS_DIR", str(tmp_path.parent / f"{tmp_path.name}-keys"))
     py = rules / "red_light.py"
     py.write_text(py.read_text() + "\n# reviewed again\n")
     meta = read_meta(rules / "red_light.toml")
@@ -311,3 +312,34 @@ def test_warm_up_loads_the_inputs_once_and_only_the_maps_the_build_needs(mini_wo
         for ex in job._WORKER_STATE.get((str(mini_world), "v1.0-mini"), {}).get("rules", {}).values():
             ex.close()
         job._WORKER_STATE.clear()
+
+
+def _rule_processes_of_this_process() -> set[int]:
+    """Live children of this process running ``pipeline.confine.child``."""
+    me, found = os.getpid(), set()
+    for d in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            stat = Path(f"/proc/{d}/stat").read_text().rsplit(")", 1)[1].split()
+            if int(stat[1]) == me and stat[0] != "Z" and b"pipeline.confine" in Path(f"/proc/{d}/cmdline").read_bytes():
+                found.add(int(d))
+        except (OSError, ValueError, IndexError):
+            pass
+    return found
+
+
+def test_a_serial_build_stops_its_rule_processes(mini_world, tmp_path, monkeypatch):
+    """The serial build runs the rule processes under the caller's process; none outlives build(),
+    whether it succeeds or stops on an error (a notebook calling build() in a loop must not pile
+    them up)."""
+    before = _rule_processes_of_this_process()
+    build(_cfg(mini_world, tmp_path / "a", limit=8))
+    assert _rule_processes_of_this_process() - before == set()
+
+    def chunk_dies(spec):  # after warm_worker started the rule processes
+        assert _rule_processes_of_this_process() - before, "the rule processes were not running"
+        raise RuntimeError("simulated chunk failure")
+
+    monkeypatch.setattr(job, "run_chunk", chunk_dies)
+    with pytest.raises(RuntimeError, match="simulated chunk failure"):
+        build(_cfg(mini_world, tmp_path / "b", limit=8))
+    assert _rule_processes_of_this_process() - before == set()

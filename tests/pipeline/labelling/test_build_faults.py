@@ -77,7 +77,8 @@ def _rules_with(tmp_path, monkeypatch, rule_id: str, code: str) -> Path:
 
     from pipeline.rulekit.loader import DEFAULT_RULES_DIR, write_rule
 
-    monkeypatch.setenv("SHIFT_KEYS_DIR", str(tmp_path / "keys"))
+    # keys outside the workspace that holds rules/ (a key beside the rules is not trusted)
+    monkeypatch.setenv("SHIFT_KEYS_DIR", str(tmp_path.parent / f"{tmp_path.name}-keys"))
     rules = tmp_path / "rules"
     shutil.copytree(DEFAULT_RULES_DIR, rules)
     write_rule(rules, rule_id, code, {"text": "test rule", "rule_set": "stop",
