@@ -8,7 +8,9 @@ stage-2 model (`stage2/best.pt`), streams the test role through `model.metrics.M
   throughput; with ``eval.calibrate="temperature"`` the NLL/ECE/entropy columns are those of the
   predictive distribution after post-hoc temperature scaling (``model.calibration``, T fitted on
   the validation role, recorded as ``posthoc_temperature``), and ``NLL_raw`` / ``ECE_raw`` keep
-  the uncalibrated values; ``by_city`` repeats the main metrics per city; ``prior_quality``
+  the uncalibrated values; ``by_city`` repeats the main metrics per city; ``calibration``
+  breaks the top-1 ECE (raw and after T) down by standstill / moving / city and confidence bin
+  on the main metrics' samples (``model.calibration_breakdown``); ``prior_quality``
   (runs with a stage-1 prior) scores the prior's compliance probabilities on the validation rule
   labels (:func:`prior_quality`);
 - per_sample.parquet: one row per test sample (:data:`PER_SAMPLE_DOC`), the input of the paired
@@ -48,6 +50,7 @@ import torch
 from torch import nn
 
 from model.api import Batch, ModelOutput
+from model.calibration_breakdown import calibration_breakdown, velocities
 from model.config import Config, config_from_dict
 from model.metrics import MetricSuite, UncertaintyStats, sort_modes
 from model.runtime import DistInfo, atomic_write, atomic_write_json, resolve_device
@@ -75,6 +78,7 @@ PER_SAMPLE_DOC = {
     "sample_idx": "row of samples.parquet",
     "scene": "scene name (the bootstrap resamples scenes)",
     "city": "boston | singapore",
+    "velocity": "agent speed at the current sample (m/s, samples.parquet), NaN where unknown (state_nan_mask)",
     "gt_class": "index of the ground-truth anchor",
     "top1": "index of the most probable anchor",
     "minADE_1": "ADE of the top-1 anchor (m)", "minADE_5": "min ADE over the top-5 anchors (m)",
@@ -495,6 +499,7 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
                         **{k: v[j:j + 1] for k, v in batch.__dict__.items()})}))
             pos += len(b)
     per_sample = {"sample_idx": ds.sample_idx.copy(), "scene": scenes, "city": cities,
+                  "velocity": velocities(Path(cfg.data.artifacts), ds.sample_idx),
                   **{k: np.concatenate(v) for k, v in columns.items()}}
     metrics = suite.compute()
     if train_city:  # the AUROC separates the other city from the training city over all samples
@@ -509,6 +514,8 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
     metrics["eval_seed"] = seed
     metrics["seeded_head_api"] = _seeded_predict(model, "multiclass") is not None
     metrics["by_city"] = {c: city_summary(per_sample, cities == c) for c in sorted(set(cities))}
+    metrics["calibration"] = calibration_breakdown({k: v[in_subset] for k, v in per_sample.items()},
+                                                   temperature=temperature)
     quality = prior_quality(cfg, run_dir, dev, seed, rule_names)
     if quality is not None:
         metrics["prior_quality"] = quality

@@ -6,10 +6,11 @@ protocol for every seed, then writes `results/<name>/`:
   every model against the group's SNGP_U with 95 % intervals over seeds and over test scenes
   (`model.stats`) and the difference they can resolve, rule-violation mass per rule (all samples
   and the samples where the rule is active), the stage-1 priors' quality on the validation rule
-  labels, latency;
+  labels, the calibration breakdown (ECE raw / after T per standstill / moving / city), latency;
 - `paired_differences.png`, `reliability.png`: the intervals, and the reliability of every row
   (pooled over seeds) before and after the post-hoc temperature;
-- `results.json`: every per-seed metric; `stats.json`: every interval; `configs/<run>.toml`:
+- `results.json`: every per-seed metric; `stats.json`: every interval (and ``calibration``: the
+  breakdown's means over seeds per row); `configs/<run>.toml`:
   the resolved config of each trained row;
 - `runs/<run>/seed<k>/`: the run directories (`eval/per_sample.parquet` feeds the statistics).
 `run_all(...)` (`shift-train experiment all`) runs the four protocols and writes
@@ -156,16 +157,20 @@ def row_metrics(row: Row, metrics: dict[str, Any], cols: dict[str, np.ndarray]) 
 
 
 def _row_metrics(row: Row, metrics: dict[str, Any], sub: dict[str, np.ndarray]) -> dict[str, Any]:
-    """:func:`row_metrics` on the row's columns ``sub`` (:func:`_row_columns`)."""
+    """:func:`row_metrics` on the row's columns ``sub`` (:func:`_row_columns`); ``calibration``
+    (:func:`model.calibration_breakdown.calibration_breakdown`) is recomputed on them too."""
+    from model.calibration_breakdown import calibration_breakdown
     from model.stats import ece
 
-    out = {k: v for k, v in metrics.items() if k != "by_city"}
+    out = {k: v for k, v in metrics.items() if k not in ("by_city", "calibration")}
     n = len(sub["city"])
     out["n_samples"] = n
     for key, v in sub.items():
-        if v.dtype.kind in "fiub" and key not in ("sample_idx", "gt_class", "top1", "ood"):
+        if v.dtype.kind in "fiub" and key not in ("sample_idx", "gt_class", "top1", "ood", "velocity"):
             out[key] = float(np.mean(v)) if n else math.nan
     out["ECE"], out["ECE_raw"] = ece(sub, "conf"), ece(sub, "conf_raw")
+    if "velocity" in sub:  # the breakdown of the row's samples (runs evaluated before it have none)
+        out["calibration"] = calibration_breakdown(sub, temperature=metrics.get("posthoc_temperature"))
     for key in [k for k in sub if k.startswith("active/")]:
         rule = key.split("/", 1)[1]
         act = sub[key] > 0
@@ -452,7 +457,9 @@ def format_table(protocol: Protocol, results: dict[str, list[dict[str, Any]]], s
                  stats: dict[str, dict[str, Any]] | None = None, reps: int | None = None) -> str:
     """Markdown: the paper-shaped table (mean ± std over seeds); with ``stats``
     (:func:`paired_stats`) the paired differences vs SNGP_U, the rule-violation tables and the
-    prior-quality table follow."""
+    prior-quality table and the calibration breakdown
+    (:func:`model.calibration_breakdown.breakdown_lines`) follow."""
+    from model.calibration_breakdown import breakdown_lines
     from model.stats import REPS
 
     lines = _main_table(protocol, results, seeds)
@@ -460,6 +467,7 @@ def format_table(protocol: Protocol, results: dict[str, list[dict[str, Any]]], s
         lines += _diff_table(protocol, stats, len(seeds), REPS if reps is None else reps)
     lines += _rule_tables(protocol, results) if stats is not None else []
     lines += _prior_table(protocol, results) if stats is not None else []
+    lines += breakdown_lines(protocol.rows, results) if stats is not None else []
     return "\n".join(lines) + "\n"
 
 
@@ -625,6 +633,7 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
     is seeded on its own). With `jobs` > 1 latency is re-measured at the end in this process, one
     model at a time, so parallel jobs do not distort it. `reps`: bootstrap resamples.
     """
+    from model.calibration_breakdown import breakdown_summary
     from model.evaluate import EVAL_SEED, measure_run_latency, read_per_sample
     from model.stats import REPS
     from model.train import (
@@ -731,7 +740,8 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
               f"evaluation {cpu['eval']:.0f} s).\n")
     atomic_write_text(root / "table.md", table)
     atomic_write_json(root / "stats.json", {"protocol": name, "seeds": seeds, "reps": reps,
-                                            "reference": protocol.reference, "rows": stats})
+                                            "reference": protocol.reference, "rows": stats,
+                                            "calibration": breakdown_summary(selected, results)})
     atomic_write_json(root / "results.json", {
         "protocol": name, "preset": preset, "seeds": seeds, "artifacts": artifacts,
         "dataset_id": manifest.get("dataset_id"), "eval_seed": eval_seed,

@@ -16,10 +16,12 @@ import json
 import os
 import platform
 import random
+import secrets
 import shutil
+import signal
 import sys
-import tempfile
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -161,11 +163,12 @@ def write_error(path: Path, e: BaseException) -> WriteError:
         f"another --out; the file it replaces (if any) is intact, so re-run the same command with --resume")
 
 
-def _tmp_beside(path: Path) -> Path:
+def tmp_beside(path: Path, suffix: str = ".tmp") -> Path:
+    """A hidden, unique sibling name for ``path`` (``.<name>.<random><suffix>``); the file is *not*
+    created. Naming before creating matters: with ``mkstemp`` a Ctrl-C landing between its open and
+    its return leaves a temp file whose name the caller never learnt, so nothing removes it."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    return Path(tmp)
+    return path.with_name(f".{path.name}.{secrets.token_hex(6)}{suffix}")
 
 
 def _fsync_dir(directory: Path) -> None:
@@ -181,29 +184,70 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
+def _interrupted(e: BaseException) -> bool:
+    """A KeyboardInterrupt anywhere in ``e``'s chain of causes and contexts."""
+    seen: set[int] = set()
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False
+
+
+@contextlib.contextmanager
+def sigint_deferred() -> Iterator[None]:
+    """Hold a Ctrl-C (SIGINT) off until the block ends, then deliver it as usual.
+
+    A KeyboardInterrupt raised inside ``torch.save``'s writer callback can abort the whole process
+    in torch's C++ (a "Fatal Python error: Aborted", no clean-up at all), and anywhere else it
+    tears the write; a checkpoint takes milliseconds to a second, so the interrupt waits for it.
+    Only the main thread can hold signals this way; elsewhere the block runs unchanged."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    pending: list = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: pending.append(frame))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if pending:
+            if callable(previous):
+                previous(signal.SIGINT, pending[0])
+            elif previous == signal.SIG_DFL:
+                signal.raise_signal(signal.SIGINT)
+
+
 def atomic_write(path: Path, write: Callable[[Any], None]) -> None:
     """Write through ``write(file)`` to a temp file beside ``path``, fsync, rename: a reader sees
-    the old file or the complete new one, never a part (a kill, a full disk, Ctrl-C). Failures to
-    write become :class:`WriteError`; the temp file is removed either way."""
-    path = Path(path)
+    the old file or the complete new one, never a part (a kill, a full disk, Ctrl-C: held off
+    until the rename, :func:`sigint_deferred`). Failures to write become :class:`WriteError`; the
+    temp file is removed either way."""
+    with sigint_deferred():
+        _atomic_write(Path(path), write)
+
+
+def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
     tmp: Path | None = None
     try:
-        tmp = _tmp_beside(path)
-        with open(tmp, "wb") as f:
+        tmp = tmp_beside(path)
+        with open(tmp, "xb") as f:  # "x": a name clash is an error, never someone else's file
             write(f)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
         tmp = None
         _fsync_dir(path.parent)
-    except OSError as e:
-        raise write_error(path, e) from None
-    except RuntimeError as e:  # torch.save reports a failed write as RuntimeError
-        if "write" in str(e).lower():
+    except (OSError, RuntimeError) as e:
+        if _interrupted(e):  # Ctrl-C inside torch.save's writer surfaces as its RuntimeError
+            raise KeyboardInterrupt from None
+        # torch.save reports a failed write as RuntimeError
+        if isinstance(e, OSError) or "write" in str(e).lower():
             raise write_error(path, e) from None
         raise
     finally:
-        if tmp is not None:
+        if tmp is not None:  # also when the interrupt came before the file existed
             with contextlib.suppress(OSError):
                 tmp.unlink()
 

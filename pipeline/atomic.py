@@ -2,15 +2,21 @@
 
 A file is written to a hidden sibling temp name (pyarrow and DuckDB globs skip dot-files),
 fsynced and `os.replace`d into place, so a reader sees the old file or the new one, never half a
-file; the temp file is removed if the write fails.
+file; the temp file is removed if the write fails. An OS error (disk full, read-only, ...)
+names the file that was being written, not its temp name.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import re
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
+
+_ERRNO_IN_TEXT = re.compile(r"\[errno (\d+)\]", re.IGNORECASE)  # pyarrow: "Detail: [errno 28] ..."
 
 
 def tmp_path_for(path: Path) -> Path:
@@ -19,19 +25,39 @@ def tmp_path_for(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
+def _naming(exc: OSError, path: Path) -> OSError:
+    """``exc`` as an OSError of the same errno that names ``path``."""
+    code = exc.errno
+    if code is None and (m := _ERRNO_IN_TEXT.search(str(exc))):
+        code = int(m.group(1))
+    if code is None:
+        return OSError(None, str(exc), str(path))
+    return OSError(code, exc.strerror or os.strerror(code), str(path))
+
+
+@contextlib.contextmanager
+def atomic_target(path: Path) -> Iterator[Path]:
+    """Yield a temp sibling of ``path`` to write; it is renamed onto ``path`` when the block ends
+    and removed when it raises. An OS error is re-raised naming ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path_for(path)
     try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+        yield tmp
         os.replace(tmp, path)
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise _naming(exc, path) from exc
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    with atomic_target(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def atomic_write_json(path: Path, obj, *, indent: int = 2, sort_keys: bool = True) -> None:

@@ -120,7 +120,7 @@ class CandidateStore:
         try:
             data = json.loads(path.read_text())
             return Candidate(**data)
-        except (json.JSONDecodeError, TypeError) as e:
+        except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as e:
             raise CandidateError(f"{path} is corrupt ({e}); regenerate the candidate with "
                                  "`shift-rules generate` or restore the file") from e
 

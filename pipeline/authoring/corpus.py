@@ -244,16 +244,22 @@ def rule_passages(rules_dir: Path) -> tuple[list[Passage], list[str]]:
 # ----------------------------------------------------------------------------- map facts
 
 
-def mapfacts_passages(dataroot: Path | None) -> list[Passage]:
-    """Per-location counts of layers and stop-line types from ``maps/expansion/*.json``."""
+def mapfacts_passages(dataroot: Path | None) -> tuple[list[Passage], list[str]]:
+    """Per-location counts of layers and stop-line types from ``maps/expansion/*.json``; an
+    unreadable map is listed as skipped (the trial world's loader reports it with the fix)."""
     if dataroot is None:
-        return []
-    out = []
+        return [], []
+    out: list[Passage] = []
+    skipped: list[str] = []
     for path in sorted((Path(dataroot) / "maps" / "expansion").glob("*.json")):
         try:
-            data = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError):
-            continue  # the trial world's loader reports corrupt maps with the fix; not our job
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            skipped.append(f"{path}: unreadable map, no map facts from it ({type(e).__name__}: {e})")
+            continue
+        if not isinstance(data, dict):
+            skipped.append(f"{path}: not a map expansion file (a JSON object), no map facts from it")
+            continue
         counts = {k: len(v) for k, v in data.items() if isinstance(v, list)}
         stop_types = Counter(r.get("stop_line_type") for r in data.get("stop_line", []))
         n_inter = sum(bool(r.get("is_intersection")) for r in data.get("road_segment", []))
@@ -263,7 +269,7 @@ def mapfacts_passages(dataroot: Path | None) -> list[Passage]:
                 + f"road_segment with is_intersection=True: {n_inter}.")
         out.append(Passage(f"mapfacts:{path.stem}", "mapfacts", f"facts of map {path.stem}",
                            text, layers_in(text), f"maps/expansion/{path.name}"))
-    return out
+    return out, skipped
 
 
 def build_corpus(rules_dir: Path, dataroot: Path | None = None,
@@ -288,7 +294,9 @@ def build_corpus(rules_dir: Path, dataroot: Path | None = None,
         passages += p
         skipped += s
     if "mapfacts" in sources:
-        passages += mapfacts_passages(dataroot)
+        p, s = mapfacts_passages(dataroot)
+        passages += p
+        skipped += s
     ids = Counter(p.id for p in passages)
     dup = [i for i, n in ids.items() if n > 1]
     if dup:

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from pipeline.authoring.candidates import Candidate, CandidateStore
+from pipeline.authoring.candidates import Candidate, CandidateError, CandidateStore
 from pipeline.authoring.corpus import build_corpus
 from pipeline.authoring.embedders import embedder_id, make_embedder
 from pipeline.authoring.index import RetrievalIndex, retrieve
@@ -127,8 +127,27 @@ def generate(cfg: GenerateConfig, progress: Progress | None = None) -> Candidate
     p.status(f"loading {world.n_scenes * world.per_scene} trial samples from {cfg.dataroot}")
     world.contexts()  # fail here, before any LLM time is spent, if the world is broken
     cand.trial_world = world_record(world, ws)
-    png = store.png_path(cand.id)
+    try:
+        _run_attempts(cfg, p, llm, prompts, messages, world, store, cand)
+    except KeyboardInterrupt:
+        raise KeyboardInterrupt(interrupted_note(store, cand.id)) from None
+    return cand
 
+
+def interrupted_note(store: CandidateStore, cid: str) -> str:
+    """What a Ctrl-C during the attempts leaves behind: the attempts stored so far, or nothing."""
+    try:
+        kept = store.load(cid)
+    except CandidateError:
+        return "stopped before the first attempt finished; nothing was stored: re-run the same command"
+    return (f"{len(kept.attempts)} finished attempt(s) are kept as candidate {cid} ({kept.status}): "
+            f"`shift-rules review {cid}` shows them; re-run the same command to start again")
+
+
+def _run_attempts(cfg: GenerateConfig, p: Progress, llm: LLM, prompts: PromptSet, messages: list,
+                  world: TrialWorld, store: CandidateStore, cand: Candidate) -> None:
+    """Generation + repair rounds; the candidate is saved after every attempt and at the end."""
+    png = store.png_path(cand.id)
     for n in range(1, cfg.max_attempts + 1):
         p.status(f"attempt {n}/{cfg.max_attempts}: asking {cfg.llm.model}")
         try:
@@ -145,7 +164,7 @@ def generate(cfg: GenerateConfig, progress: Progress | None = None) -> Candidate
             trial: dict = {"ok": False, "skipped": "no code"}
         else:
             p.status(f"attempt {n}: static check and sandboxed trial")
-            findings, trial = check_and_trial(code, world, ws.rules_dir, cfg.limits, png)
+            findings, trial = check_and_trial(code, world, cfg.workspace.rules_dir, cfg.limits, png)
         attempt["findings"] = [f.to_dict() for f in findings]
         attempt["trial"] = trial
         cand.attempts.append(attempt)
@@ -161,4 +180,3 @@ def generate(cfg: GenerateConfig, progress: Progress | None = None) -> Candidate
         store.save(cand)  # keep what we have after every attempt
     cand.log("generated", "generate", attempts=len(cand.attempts), status=cand.status)
     store.save(cand)
-    return cand

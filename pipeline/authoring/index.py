@@ -4,7 +4,9 @@ One collection (``shift-corpus``) under ``<workspace>/data/rag/chroma``. Its met
 corpus content hash and the embedder id; ``ensure`` compares both and rebuilds on any difference,
 so an edited docstring, a newly approved rule or a different embedder never serves stale passages.
 Telemetry is off and an explicit, registered embedding function is always passed (Chroma's default
-one would try to download a model).
+one would try to download a model). A store Chroma cannot read (a corrupt or foreign
+``chroma.sqlite3``) raises :class:`IndexUnreadable`, naming the file and the fix: the index is a
+cache of the corpus, so deleting the folder loses nothing.
 """
 
 from __future__ import annotations
@@ -15,12 +17,24 @@ from pathlib import Path
 
 import chromadb
 from chromadb.config import Settings
+from chromadb.errors import InternalError
 
 from pipeline.authoring.corpus import Corpus, Passage
 from pipeline.authoring.embedders import embedder_id
 
 COLLECTION = "shift-corpus"
 INDEX_FORMAT = 2  # 2: passages embedded by their lead (Passage.embed_text)
+
+
+class IndexUnreadable(RuntimeError):
+    """The persistent index cannot be read; the message names the file and the fix."""
+
+
+def unreadable(path: Path, exc: BaseException) -> IndexUnreadable:
+    why = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+    return IndexUnreadable(
+        f"the retrieval index {path / 'chroma.sqlite3'} cannot be read ({why}): delete {path} and "
+        "re-run; it is rebuilt from the corpus (map API, schema, approved rules)")
 
 
 @dataclass(frozen=True)
@@ -47,8 +61,11 @@ class RetrievalIndex:
         self.path.mkdir(parents=True, exist_ok=True)
         self.ef = embedding_function
         self.embedder_id = embedder_id(embedding_function)
-        self._client = chromadb.PersistentClient(
-            path=str(self.path), settings=Settings(anonymized_telemetry=False, allow_reset=False))
+        try:
+            self._client = chromadb.PersistentClient(
+                path=str(self.path), settings=Settings(anonymized_telemetry=False, allow_reset=False))
+        except InternalError as exc:  # "file is not a database", "database disk image is malformed"
+            raise unreadable(self.path, exc) from None
         self._col = None
         self.rebuilt = False
 
@@ -64,6 +81,12 @@ class RetrievalIndex:
 
     def ensure(self, corpus: Corpus) -> RetrievalIndex:
         """Open the collection; rebuild it if the corpus hash or the embedder differ."""
+        try:
+            return self._ensure(corpus)
+        except InternalError as exc:
+            raise unreadable(self.path, exc) from None
+
+    def _ensure(self, corpus: Corpus) -> RetrievalIndex:
         meta = self._stored_metadata()
         want = {"corpus_sha256": corpus.content_hash, "embedder": self.embedder_id,
                 "index_format": INDEX_FORMAT}

@@ -58,6 +58,11 @@ class ReviewError(RuntimeError):
     pass
 
 
+class ChecksFailed(ReviewError):
+    """The rule code did not pass the static check or the trial; nothing was approved (the
+    CLI exits 1 for this, 2 for other refusals)."""
+
+
 def default_reviewer() -> str:
     try:
         return os.environ.get("SHIFT_REVIEWER") or getpass.getuser()
@@ -183,7 +188,7 @@ def approve(store: CandidateStore, ws: Workspace, cid: str, *, reviewer: str,
         c.status = "failed"
         c.log("approval-refused", reviewer, sha256=digest, reason="checks failed at approval")
         store.save(c)
-        raise ReviewError(f"candidate {cid} did not pass its checks, re-run at approval on sha256 "
+        raise ChecksFailed(f"candidate {cid} did not pass its checks, re-run at approval on sha256 "
                           f"{digest[:16]} ({_failure(findings, trial)}); fix it with "
                           f"`shift-rules review {cid}` (edit) or reject it")
     meta = {
@@ -238,6 +243,10 @@ def edit_in_editor(store: CandidateStore, c: Candidate) -> bool:
 
 class PinError(ReviewError):
     pass
+
+
+class PinChecksFailed(PinError, ChecksFailed):
+    """The rule file fails the static check or the trial: not pinned."""
 
 
 def _rules_except(rules_dir: Path, rule_id: str, into: Path) -> Path:
@@ -323,10 +332,10 @@ def pin_rule(ws: Workspace, rule_id: str, *, reviewer: str, text: str | None = N
                                              others, limits)
     bad = errors(findings)
     if bad and trial.get("skipped") == "static check failed":
-        raise PinError(f"{py_path} fails the static checks, not pinned: "
+        raise PinChecksFailed(f"{py_path} fails the static checks, not pinned: "
                        + "; ".join(escape_text(str(f)) for f in bad))
     if not passed:
-        raise PinError(f"{py_path} fails the sandboxed trial, not pinned: {_failure(findings, trial)}")
+        raise PinChecksFailed(f"{py_path} fails the sandboxed trial, not pinned: {_failure(findings, trial)}")
     write_rule(rules_dir, rule_id, data, {"text": new_text, "rule_set": new_set, "provenance": prov})
     (loaded,) = load_rules(rules_dir, select=[rule_id])
     if loaded.sha256 != digest:

@@ -15,7 +15,7 @@ _err = Console(stderr=True)
 
 def _fail(msg: str) -> None:
     """One line on stderr and exit 2 (bad input or a condition the user can fix); see
-    README, "Exit codes"."""
+    pipeline/cli/README.md, "Exit codes"."""
     _err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True, markup=True)
     raise typer.Exit(code=2)
 
@@ -45,6 +45,9 @@ def build(
     raster shards, failures.parquet, manifest.json last) as defined in ARTIFACTS.md. Re-running
     resumes: finished chunks are reused from OUT/cache/, and a changed rule re-labels only that
     rule. Prints the dataset directory at the end.
+
+    Exit codes: 0 built; 2 bad input, a failing rule or a full/read-only disk (one line with the
+    fix); 130 interrupted (finished chunks kept, re-run to resume).
     """
     from pipeline.labelling.job import BuildConfig, default_rules_dir
     from pipeline.labelling.job import build as run_build
@@ -72,6 +75,11 @@ def build(
         result = run_build(cfg)
     except BuildError as exc:
         _fail(str(exc))
+    except OSError as exc:  # not a full or read-only disk (those are BuildErrors): still one line
+        from rich.markup import escape
+
+        _fail(escape(f"{exc.filename or out}: {exc.strerror or exc}; check the path and the permissions, then "
+                     f"re-run the same command (finished chunks are kept in {out}/cache/)"))
     except KeyboardInterrupt:
         _err.print(f"interrupted: finished chunks are kept in {out}/cache/; re-run the same command to resume",
                    highlight=False)

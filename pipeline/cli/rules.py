@@ -10,12 +10,22 @@
                                      (static check + sandboxed trial, then a signed approval)
     shift-rules keys                 the approval keys: where the signing key lives, which
                                      public keys are trusted; --trust FILE.pub, --init
+
+Exit codes (the same in every command and in `shift-label`, `shift-train`; see
+pipeline/cli/README.md): 0 done; 1 the command ran and the rule code did not pass its checks
+(`generate`: no attempt passed; `review --recheck`, `review --approve`, `pin`: the code
+fails the static check or the sandboxed trial, nothing approved); 2 bad input or a
+refusal, with one line naming the fix; 130 interrupted (Ctrl-C), with one line saying what was
+kept.
 """
 
 from __future__ import annotations
 
+import functools
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import typer
 from rich.console import Console
@@ -42,12 +52,62 @@ HostOpt = typer.Option(None, "--host", help="Ollama server (default: $OLLAMA_HOS
 EmbedderOpt = typer.Option("auto", "--embedder", help="Retrieval embedder: auto (Ollama if it has the embed model, else MiniLM), ollama, minilm, hashing.")
 
 
-def _fail(console: Console, msg: str, code: int = 1) -> None:
+#: The exit code of a command that ran to the end and whose rule code did not pass its checks.
+EXIT_CHECKS_FAILED = 1
+#: Bad input, a missing server/model/world, or a refusal: one line with the fix.
+EXIT_BAD_INPUT = 2
+#: Interrupted (Ctrl-C): one line saying what was kept and how to go on.
+EXIT_INTERRUPTED = 130
+CHECKS_EPILOG = ("Exit codes: 0 done; 1 the rule code did not pass the static check or the trial "
+                 "(nothing approved; see the message); 2 bad input or a refusal (one line with the "
+                 "fix); 130 interrupted (one line: what was kept).")
+EPILOG = ("Exit codes: 0 done; 2 bad input or a refusal (one line with the fix); 130 interrupted "
+          "(one line: what was kept).")
+
+F = TypeVar("F", bound=Callable[..., None])
+
+
+def _fail(console: Console, msg: str, code: int = EXIT_BAD_INPUT) -> None:
     console.print(f"[bold red]error:[/bold red] {msg}", highlight=False)
     raise typer.Exit(code)
 
 
-def _fail_escaped(console: Console, msg: str, code: int = 1) -> None:
+def _interrupted(msg: str) -> None:
+    """One line on stderr saying what was kept, and exit 130 (no traceback)."""
+    from rich.markup import escape
+
+    Console(stderr=True, highlight=False, soft_wrap=True).print(
+        f"[bold yellow]interrupted:[/bold yellow] {escape(msg)}")
+    raise typer.Exit(EXIT_INTERRUPTED)
+
+
+def _os_error(exc: OSError) -> str:
+    where = exc.filename or "a file"
+    return (f"could not read or write {where} ({exc.strerror or exc}); check the path, the free "
+            "space and the permissions, then re-run the same command (files are replaced whole, "
+            "so what was there is intact)")
+
+
+def _guarded(kept: str) -> Callable[[F], F]:
+    """Ctrl-C in the command: one line (the KeyboardInterrupt's own message, else ``kept``) and
+    exit 130; an OS error (disk full, permissions) not handled by the command: one line, exit 2."""
+
+    def deco(fn: F) -> F:
+        @functools.wraps(fn)
+        def wrapped(*args, **kwargs) -> None:
+            try:
+                fn(*args, **kwargs)
+            except KeyboardInterrupt as exc:
+                _interrupted(str(exc) or kept)
+            except OSError as exc:
+                _fail_escaped(Console(stderr=True, highlight=False, soft_wrap=True), _os_error(exc))
+
+        return wrapped  # type: ignore[return-value]
+
+    return deco
+
+
+def _fail_escaped(console: Console, msg: str, code: int = EXIT_BAD_INPUT) -> None:
     """``_fail`` for messages that may carry untrusted text (rule/candidate content, paths):
     control characters and rich markup are escaped."""
     from pipeline.authoring.review import safe_markup
@@ -55,7 +115,9 @@ def _fail_escaped(console: Console, msg: str, code: int = 1) -> None:
     _fail(console, safe_markup(msg, 4000), code)
 
 
-@app.command()
+@app.command(epilog=CHECKS_EPILOG)
+@_guarded("stopped before the first attempt finished; nothing was stored (a half-built retrieval "
+          "index is rebuilt on the next run): re-run the same command")
 def generate(
     rule: str = typer.Argument(..., help='The traffic rule in plain words, e.g. "Stop at red lights".'),
     model: str = typer.Option("llama3.3", "--model", "-m", help="Ollama model that writes the code."),
@@ -76,6 +138,7 @@ def generate(
     from pipeline.authoring.embedders import EmbedderUnavailable
     from pipeline.authoring.generate import GenerateConfig, Progress
     from pipeline.authoring.generate import generate as run_generate
+    from pipeline.authoring.index import IndexUnreadable
     from pipeline.authoring.llm import DEFAULT_OPTIONS, LLMConfig, LLMError
     from pipeline.authoring.prompting import PromptError
     from pipeline.authoring.trial import TrialWorldError
@@ -120,8 +183,9 @@ def generate(
         cand = run_generate(cfg, progress)
     except LLMError as e:
         _fail(err, str(e))
-    except (EmbedderUnavailable, PromptError, WorldMissing, TrialWorldError, ValueError) as e:
-        _fail(err, str(e))
+    except (EmbedderUnavailable, IndexUnreadable, PromptError, WorldMissing, TrialWorldError,
+            ValueError) as e:
+        _fail_escaped(err, str(e))
     if cand.status == "pending":
         console.print(f"candidate [bold]{cand.id}[/bold] is pending review: "
                       f"`shift-rules review {cand.id}`")
@@ -132,10 +196,14 @@ def generate(
         _fail(err, f"{llm_errors[-1]} (the attempts so far are stored as candidate {cand.id})")
     _fail(err, f"no attempt passed the checks after {len(cand.attempts)} attempt(s); the "
                f"candidate is stored as failed ({cand.id}): edit and re-check it with "
-               f"`shift-rules review {cand.id}`, or try again with more --max-attempts")
+               f"`shift-rules review {cand.id}`, or try again with more --max-attempts",
+          EXIT_CHECKS_FAILED)
 
 
-@app.command()
+@app.command(epilog=CHECKS_EPILOG)
+@_guarded("nothing is half-written (every file is replaced whole); `shift-rules review --list "
+          "--all` shows where each candidate stands: re-run the same command (an approval that "
+          "already wrote rules/<id>.py needs --replace)")
 def review(
     candidate_id: str | None = typer.Argument(None, help="Candidate id (see --list)."),
     list_: bool = typer.Option(False, "--list", help="Print the reviewable candidates, one per line: id, status, rule."),
@@ -163,6 +231,7 @@ def review(
     from pipeline.authoring.candidates import CandidateError, CandidateStore
     from pipeline.authoring.review import (
         REVIEWABLE,
+        ChecksFailed,
         ReviewError,
         approve,
         default_reviewer,
@@ -213,7 +282,7 @@ def review(
                         ws.dataroot(dataroot) if dataroot else None, version=version)
             show(console, store, c)
             if c.status != "pending":
-                raise typer.Exit(1)
+                raise typer.Exit(EXIT_CHECKS_FAILED)
             return
         if candidate_id:
             c = store.load(candidate_id)
@@ -226,12 +295,16 @@ def review(
             _fail(err, "interactive review needs a terminal; use --list, "
                        "<id> --approve or <id> --reject --reason \"...\"", 2)
         interactive(console, store, ws)
+    except ChecksFailed as e:
+        _fail_escaped(err, str(e), EXIT_CHECKS_FAILED)
     except (ReviewError, CandidateError, WorldMissing, TrialWorldError, RuleIntegrityError,
             TrustError) as e:
         _fail_escaped(err, str(e))
 
 
-@app.command()
+@app.command(epilog=EPILOG)
+@_guarded("the retrieval index was not finished; it is rebuilt on the next run: re-run the same "
+          "command")
 def index(
     query: str | None = typer.Option(None, "--query", help="Show the passages retrieved for this text."),
     k: int = typer.Option(8, "--k", min=1, max=50),
@@ -244,7 +317,7 @@ def index(
     """Build (or reuse) the retrieval index and print what it holds; --query to test retrieval."""
     from pipeline.authoring.embedders import EmbedderUnavailable
     from pipeline.authoring.generate import build_index
-    from pipeline.authoring.index import retrieve
+    from pipeline.authoring.index import IndexUnreadable, retrieve
     from pipeline.authoring.workspace import Workspace
 
     console = Console(highlight=False, soft_wrap=True)
@@ -252,8 +325,8 @@ def index(
     root = ws.dataroot(dataroot)
     try:
         idx, corpus = build_index(ws, embedder, host, embed_model, root if root.is_dir() else None)
-    except EmbedderUnavailable as e:
-        _fail(Console(stderr=True), str(e))
+    except (EmbedderUnavailable, IndexUnreadable) as e:
+        _fail_escaped(Console(stderr=True, highlight=False, soft_wrap=True), str(e))
     md = idx.metadata
     console.print(f"index {ws.index_dir}: {len(corpus)} passages, embedder {md.get('embedder')}, "
                   f"corpus sha256 {md.get('corpus_sha256', '')[:12]}, "
@@ -266,7 +339,9 @@ def index(
                           markup=False)
 
 
-@app.command()
+@app.command(epilog=CHECKS_EPILOG)
+@_guarded("nothing is half-written: the rule is as before or pinned (its .toml is written last; "
+          "the labeller refuses a .py that does not match it): re-run the same command")
 def pin(
     rule_id: str = typer.Argument(..., help="Id of a rule in rules/ (rules/<id>.py) edited or written by hand."),
     reviewer: str = typer.Option(..., "--reviewer", help="Who reviewed the source (recorded as approved_by)."),
@@ -289,7 +364,7 @@ def pin(
     that is already approved as it is is left untouched. `shift-label build` then relabels
     only this rule.
     """
-    from pipeline.authoring.review import ReviewError, pin_rule
+    from pipeline.authoring.review import ChecksFailed, ReviewError, pin_rule
     from pipeline.authoring.trial import TrialWorldError
     from pipeline.authoring.workspace import Workspace, WorldMissing
     from pipeline.rulekit.loader import RuleIntegrityError
@@ -300,6 +375,8 @@ def pin(
     try:
         r = pin_rule(ws, rule_id, reviewer=reviewer, text=text, rule_set=rule_set, author=author,
                      dataroot=dataroot, version=version)
+    except ChecksFailed as exc:
+        _fail_escaped(console, str(exc), EXIT_CHECKS_FAILED)
     except (ReviewError, RuleIntegrityError, TrustError, WorldMissing, TrialWorldError) as exc:
         _fail_escaped(console, str(exc))
     sha = r["sha256"]
@@ -316,7 +393,9 @@ def pin(
                       "(static check and trial passed; approval signed)", markup=False)
 
 
-@app.command()
+@app.command(epilog=EPILOG)
+@_guarded("nothing is half-written (a key file is written whole or not at all): re-run the same "
+          "command")
 def keys(
     trust_file: Path | None = typer.Option(None, "--trust", help="Trust the approvals of this public key file (ed25519 one-line or PEM): copied into <keys dir>/trusted/."),
     init: bool = typer.Option(False, "--init", help="Create your signing key now (otherwise it is created on your first approval)."),

@@ -41,6 +41,14 @@ def world(
     except WorldError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(2) from None
+    except OSError as e:  # disk full, read-only: the partial world is removed, --out untouched
+        typer.echo(f"error: could not write {e.filename or out} ({e.strerror or e}): free some space or fix the "
+                   "permissions, then re-run the same command (--out was left as it was)", err=True)
+        raise typer.Exit(2) from None
+    except KeyboardInterrupt:
+        typer.echo("interrupted: the partial world was removed and --out was left as it was: re-run the same "
+                   "command", err=True)
+        raise typer.Exit(130) from None
     typer.echo(
         f"wrote {s.out}: {s.version}, {s.scenes} scenes, {s.samples} samples, {s.annotations} annotations, "
         f"{s.prediction_tokens} prediction tokens, {s.violations} violations recorded, {s.seconds:.1f} s"

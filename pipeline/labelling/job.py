@@ -52,13 +52,15 @@ from pipeline.labelling.anchors import (
 )
 from pipeline.labelling.manifest import (
     BuildError,
+    atomic_target,
     atomic_write_json,
     canonical_hash,
     dataroot_identity,
     dataset_id,
+    is_write_error,
     library_versions,
-    tmp_path_for,
     utc_now,
+    write_failed,
 )
 from pipeline.labelling.raster import RasterConfig, get_preset
 from pipeline.labelling.samples import VERSION_SPLITS, Failure, collect_samples, failures_table
@@ -273,18 +275,13 @@ def _failure(token: str, stage: str, exc: BaseException, split: str, rule: str =
 
 
 def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_path_for(path)
-    pq.write_table(table, tmp)
-    os.replace(tmp, path)
+    with atomic_target(path) as tmp:
+        pq.write_table(table, tmp)
 
 
 def _write_npy_atomic(arr: np.ndarray, path: Path) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = tmp_path_for(path)
-    with open(tmp, "wb") as fh:
+    with atomic_target(path) as tmp, open(tmp, "wb") as fh:
         np.save(fh, arr)
-    os.replace(tmp, path)
 
 
 def _write_marker(part: Path, rows: int, failures: list[Failure], extra: dict | None = None) -> None:
@@ -766,8 +763,14 @@ def build(cfg: BuildConfig) -> BuildResult:
     _check_numbers(cfg)
     validated = _validate_inputs(cfg)
     raster = get_preset(cfg.raster, cfg.renderer)
-    with build_lock(Path(cfg.out).resolve()):  # nothing is written before the inputs are checked
-        return _build_locked(cfg, validated, raster, t_start)
+    out = Path(cfg.out).resolve()
+    with build_lock(out):  # nothing is written before the inputs are checked
+        try:
+            return _build_locked(cfg, validated, raster, t_start)
+        except OSError as exc:
+            if not is_write_error(exc):
+                raise
+            raise write_failed(exc, out) from None
 
 
 def _build_locked(cfg: BuildConfig, validated, raster: RasterConfig, t_start: float) -> BuildResult:
@@ -841,6 +844,9 @@ def _build_locked(cfg: BuildConfig, validated, raster: RasterConfig, t_start: fl
             except Exception as exc:  # a whole task failed (per-sample errors never get here)
                 from pipeline.rulekit.mapindex import MapFileError
 
+                if is_write_error(exc):  # disk full, read-only: build() names the file and the fix
+                    raise
+
                 if isinstance(exc, MapFileError):  # an input problem: re-running would not help
                     raise BuildError(str(exc)) from None
                 raise BuildError(
@@ -873,6 +879,17 @@ def _assemble(cfg, out, ds_dir, base_dir, samples, aset, rules, raster, identity
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
+    try:
+        return _assemble_into(tmp, cfg, out, ds_dir, base_dir, samples, aset, rules, raster, identity,
+                              layout, timings, t_start)
+    except BaseException:  # disk full, Ctrl-C: no half-assembled copy is left behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def _assemble_into(tmp, cfg, out, ds_dir, base_dir, samples, aset, rules, raster, identity, layout, timings,
+                   t_start) -> dict:
+    """:func:`_assemble` in the hidden directory ``tmp``, renamed onto ``ds_dir`` at the end."""
     for name in ("anchors.npy", "anchors.json", "samples.parquet"):
         _link(base_dir / name, tmp / name)
     failures: list[Failure] = []

@@ -2,19 +2,46 @@
 
 from __future__ import annotations
 
+import errno
 import hashlib
 import json
 import platform
+import shutil
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
 
-from pipeline.atomic import atomic_write_bytes, atomic_write_json, tmp_path_for  # noqa: F401 (re-exported)
+from pipeline.atomic import atomic_target, atomic_write_bytes, atomic_write_json, tmp_path_for  # noqa: F401 (re-exported)
 from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION
 
 
 class BuildError(RuntimeError):
     """A build input or state problem; the message names the problem and the fix."""
+
+
+_NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
+WRITE_ERRNOS = {errno.ENOSPC: "no space left on device", errno.EDQUOT: "disk quota exceeded",
+                errno.EROFS: "read-only file system", errno.EACCES: "permission denied",
+                errno.EPERM: "permission denied"}
+
+
+def is_write_error(exc: BaseException) -> bool:
+    """True for an OS error the user fixes on the output side (disk full, read-only, permissions)."""
+    return isinstance(exc, OSError) and exc.errno in WRITE_ERRNOS
+
+
+def write_failed(exc: OSError, out: Path) -> BuildError:
+    """One line for a write that failed under ``out``: the file, the reason, the free space, the fix."""
+    where = exc.filename or out
+    try:
+        free = f"{shutil.disk_usage(out).free / 2**20:.0f} MiB free on the disk of {out}"
+    except OSError:
+        free = f"the disk of {out}"
+    fix = ("free some space" if exc.errno in _NO_SPACE
+           else "fix the permissions (or pass another --out)")
+    return BuildError(f"could not write {where} ({WRITE_ERRNOS.get(exc.errno, exc.strerror)}; {free}): "
+                      f"{fix}, then re-run the same command: finished chunks are kept in {out}/cache/ and "
+                      "reused, no dataset was published")
 
 
 def canonical_hash(obj) -> str:

@@ -237,8 +237,14 @@ def create_signing_key(directory: Path, comment: str = "") -> Path:
     pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                             serialization.NoEncryption())
     fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)  # never clobber a key
-    with os.fdopen(fd, "wb") as fh:
-        fh.write(pem)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(pem)
+            fh.flush()
+            os.fsync(fh.fileno())
+    except BaseException:  # Ctrl-C, disk full: no half-written key left to be taken as one
+        path.unlink(missing_ok=True)
+        raise
     atomic_write_bytes(directory / SIGNING_PUB_NAME,
                        format_public(key.public_key(), comment).encode("utf-8"))
     return path

@@ -79,7 +79,14 @@ def test_geo_evaluates_each_trained_model_on_both_cities(tiny_artifacts, tmp_pat
     bs = by_slug["boston-singapore-ood-sngp-u-without-rules"]["per_seed"][0]
     assert bb["minADE_1"] != bs["minADE_1"] and bb["posthoc_temperature"] == bs["posthoc_temperature"]
     text = table.read_text()
-    assert "AUROC epi" in text and text.count("| Boston → Singapore (OoD) |") == 4  # main, diff, 2 rule tables
+    # main, diff, 2 rule tables, calibration breakdown
+    assert "AUROC epi" in text and text.count("| Boston → Singapore (OoD) |") == 5
+    # the breakdown of a row is that of its test samples: one city only, the row's
+    calib = bs["calibration"]["raw"]["strata"]
+    assert calib["all"]["n"] == bs["n_samples"] and bs["calibration"]["partitions"]["city"] == ["singapore"]
+    assert calib["all"]["ECE"] == pytest.approx(bs["ECE_raw"], rel=1e-12)
+    summary = json.loads((tmp_path / "geo" / "stats.json").read_text())["calibration"]
+    assert summary["boston-singapore-ood-sngp-u-without-rules"]["all"]["n"] == bs["n_samples"]
 
 
 def test_experiment_all_writes_every_table_and_copies_shared_runs(tiny_artifacts, tmp_path):

@@ -56,7 +56,7 @@ def test_forged_verdict_does_not_approve_a_failing_candidate(workspace, pending)
     c = store(workspace).load(pending)
     assert c.passed and c.status == "pending"  # the record says so
     r = invoke("review", pending, "--approve", "--rule-id", "forged", "--workspace", workspace)
-    assert r.exit_code == 1
+    assert r.exit_code == 1  # the checks failed (not a usage error)
     assert "did not pass its checks, re-run at approval" in r.output
     assert not (workspace / "rules" / "forged.py").exists()
     assert not (workspace / "rules" / "forged.toml").exists()
@@ -75,7 +75,7 @@ def test_swap_between_show_and_approve_is_refused(workspace, pending):
     forge(workspace, pending, OTHER)  # swapped after the reviewer looked, record made consistent
     r = invoke("review", pending, "--approve", "--sha256", sha[:16], "--rule-id", "swapped",
                "--workspace", workspace)
-    assert r.exit_code == 1 and "changed after it was shown" in r.output
+    assert r.exit_code == 2 and "changed after it was shown" in r.output
     assert not (workspace / "rules" / "swapped.py").exists()
 
     # What is shown now can be approved, and exactly that is pinned.
@@ -93,7 +93,7 @@ def test_swap_between_show_and_approve_is_refused(workspace, pending):
                                      ("0" * 64, "changed after it was shown")])
 def test_sha256_option_is_validated(workspace, pending, bad, why):
     r = invoke("review", pending, "--approve", "--sha256", bad, "--workspace", workspace)
-    assert r.exit_code == 1 and why in r.output, r.output
+    assert r.exit_code == 2 and why in r.output, r.output
     assert not any(p.stem not in {"drivable_area", "pedestrian_crossing", "red_light", "right_of_way"}
                    for p in (workspace / "rules").glob("*.py"))
 

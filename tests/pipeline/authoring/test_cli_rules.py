@@ -138,7 +138,7 @@ def test_all_attempts_fail_stores_failed_candidate_and_refuses_approval(workspac
     bad = fenced("import numpy as np\n\ndef check(ctx):\n    return [True] * ctx.num_anchors\n")
     with OllamaStub(script=bad) as s:
         r = invoke(*generate_args(workspace, s, "--max-attempts", "2", "--quiet"))
-    assert r.exit_code == 1
+    assert r.exit_code == 1  # the command ran; the code did not pass its checks
     assert "no attempt passed" in r.output
     [c] = store(workspace).list()
     assert c.status == "failed" and len(c.attempts) == 2
@@ -161,7 +161,7 @@ def _free_port() -> int:
 def test_missing_server_is_one_clear_error(workspace):
     r = invoke("generate", RULE, "--workspace", workspace, "--host", f"127.0.0.1:{_free_port()}",
                "--embedder", "hashing")
-    assert r.exit_code == 1
+    assert r.exit_code == 2
     assert "ollama serve" in r.output and "OLLAMA_HOST" in r.output
     assert "Traceback" not in r.output
     assert store(workspace).ids() == []
@@ -170,12 +170,12 @@ def test_missing_server_is_one_clear_error(workspace):
 def test_missing_server_from_environment(workspace):
     r = invoke("generate", RULE, "--workspace", workspace, "--embedder", "hashing",
                env={"OLLAMA_HOST": f"127.0.0.1:{_free_port()}"})
-    assert r.exit_code == 1 and "ollama serve" in r.output
+    assert r.exit_code == 2 and "ollama serve" in r.output
 
 
 def test_missing_model_is_one_clear_error(workspace, stub):
     r = invoke(*generate_args(workspace, stub, "--model", "codellama:70b"))
-    assert r.exit_code == 1
+    assert r.exit_code == 2
     assert "ollama pull codellama:70b" in r.output and "Traceback" not in r.output
     assert store(workspace).ids() == []
 
@@ -184,18 +184,18 @@ def test_timeout_is_one_clear_error(workspace):
     with OllamaStub(delay_s=2.0) as s:
         r = invoke("generate", RULE, "--workspace", workspace, "--host", s.url, "--embedder",
                    "hashing", "--timeout", "1")
-    assert r.exit_code == 1 and "did not answer within 1 s" in r.output
+    assert r.exit_code == 2 and "did not answer within 1 s" in r.output
 
 
 def test_bad_dataroot_names_the_fix(workspace, stub, tmp_path):
     r = invoke(*generate_args(workspace, stub, "--dataroot", tmp_path / "nowhere"))
-    assert r.exit_code == 1 and "--dataroot" in r.output and "v1.0-mini" in r.output
+    assert r.exit_code == 2 and "--dataroot" in r.output and "v1.0-mini" in r.output
 
 
 def test_reject_with_reason(workspace, pending):
     cid = pending
     r = invoke("review", cid, "--reject", "--workspace", workspace)
-    assert r.exit_code == 1 and "needs a reason" in r.output
+    assert r.exit_code == 2 and "needs a reason" in r.output
     r = invoke("review", cid, "--reject", "--reason", "ignores the footprint", "--reviewer", "bob",
                "--workspace", workspace)
     assert r.exit_code == 0
@@ -204,7 +204,7 @@ def test_reject_with_reason(workspace, pending):
                                                         "by": "bob", "reason": "ignores the footprint"}
     assert invoke("review", "--list", "--workspace", workspace).output == ""
     assert cid in invoke("review", "--list", "--all", "--workspace", workspace).output
-    assert invoke("review", cid, "--approve", "--workspace", workspace).exit_code == 1
+    assert invoke("review", cid, "--approve", "--workspace", workspace).exit_code == 2
 
 
 def test_edit_requires_recheck_then_approves_the_edited_code(workspace, pending):
@@ -213,7 +213,7 @@ def test_edit_requires_recheck_then_approves_the_edited_code(workspace, pending)
     edited = GOOD_RULE.replace("covered_by", "within")
     py.write_text(edited)  # what $EDITOR would do
     r = invoke("review", cid, "--approve", "--workspace", workspace)
-    assert r.exit_code == 1 and "--recheck" in r.output
+    assert r.exit_code == 2 and "--recheck" in r.output
     r = invoke("review", cid, "--recheck", "--workspace", workspace)
     assert r.exit_code == 0, r.output
     r = invoke("review", cid, "--approve", "--rule-id", "on_road_within", "--workspace", workspace)
@@ -255,7 +255,7 @@ def test_interactive_review_edit_and_approve(workspace, pending, monkeypatch, tm
 def test_approve_refuses_to_overwrite_a_shipped_rule(workspace, pending):
     cid = pending
     r = invoke("review", cid, "--approve", "--rule-id", "drivable_area", "--workspace", workspace)
-    assert r.exit_code == 1 and "already exists" in r.output
+    assert r.exit_code == 2 and "already exists" in r.output
 
 
 def test_candidate_json_is_complete_and_valid_json(workspace, pending):
@@ -275,9 +275,9 @@ def test_corrupt_or_unknown_candidate_is_one_clear_error(workspace, pending):
     path = store(workspace).dir(pending) / "candidate.json"
     path.write_text(path.read_text()[:100])
     r = invoke("review", pending, "--approve", "--workspace", workspace)
-    assert r.exit_code == 1 and "is corrupt" in r.output and "Traceback" not in r.output
+    assert r.exit_code == 2 and "is corrupt" in r.output and "Traceback" not in r.output
     r = invoke("review", "no-such-candidate", "--reject", "--reason", "x", "--workspace", workspace)
-    assert r.exit_code == 1 and "no candidate 'no-such-candidate'" in r.output
+    assert r.exit_code == 2 and "no candidate 'no-such-candidate'" in r.output
 
 
 def test_index_command_reports_and_queries(workspace):
@@ -295,5 +295,5 @@ def test_corrupt_trial_world_is_one_clear_error(workspace, stub, mini_world, tmp
     shutil.copytree(mini_world, broken)
     (broken / "v1.0-mini" / "sample.json").write_text("[{not json")
     r = invoke(*generate_args(workspace, stub, "--dataroot", broken))
-    assert r.exit_code == 1 and "cannot load the trial world" in r.output
+    assert r.exit_code == 2 and "cannot load the trial world" in r.output
     assert "Traceback" not in r.output and stub.chat_requests == []

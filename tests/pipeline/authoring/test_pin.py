@@ -76,7 +76,7 @@ def test_pin_a_new_hand_written_rule(workspace: Path) -> None:
     with pytest.raises(RuleIntegrityError, match="metadata file is missing"):
         load_rules(rules, select=["keep_on_road"])
     res = pin(workspace, "keep_on_road", "--reviewer", "dora")
-    assert res.exit_code == 1 and "--text" in res.output and "--rule-set" in res.output
+    assert res.exit_code == 2 and "--text" in res.output and "--rule-set" in res.output
     assert not (rules / "keep_on_road.toml").exists()
 
     res = pin(workspace, "keep_on_road", "--reviewer", "dora", "--text", "Stay on the road.",

@@ -211,7 +211,7 @@ def test_keys_command_shows_the_directory_and_trusted_keys(keys_dir: Path) -> No
     bad = keys_dir.parent / "bad.pub"
     bad.write_text("ssh-rsa AAAA nope\n")
     r = CliRunner().invoke(app, ["keys", "--trust", str(bad)])
-    assert r.exit_code == 1 and "expected a line" in r.output
+    assert r.exit_code == 2 and "expected a line" in r.output
 
 
 def test_keys_the_rules_own_workspace_holds_are_not_trusted(tmp_path, monkeypatch):

@@ -1,5 +1,5 @@
 """Build faults that used to hang, race or pass silently: numeric flags, one build per --out,
-a published dataset never replaced."""
+a published dataset never replaced, a disk that fills up mid-build, `world` interrupted."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from typer.testing import CliRunner
 
 from pipeline.cli.label import app
-from pipeline.labelling.job import BuildConfig, build, build_lock
+from pipeline.labelling.job import BuildConfig, build, build_lock, marker_of
 from pipeline.labelling.manifest import BuildError
 
 
@@ -155,3 +155,93 @@ def test_malformed_inputs_are_one_line_naming_the_file(mini_world, tmp_path, cor
     assert all(n in text for n in needles), text
     assert "Traceback" not in text and "re-run the same command to resume" not in text
     assert not list((tmp_path / "o").glob("ds-*"))
+
+
+def _parts(out: Path) -> dict[Path, int]:
+    """{cache part: inode} of the raster shards and label parts that have their marker."""
+    return {p: p.stat().st_ino for p in (out / "cache").rglob("part-*.parquet")
+            if marker_of(p).exists()} | {p: p.stat().st_ino for p in (out / "cache").rglob("*.npy")
+                                          if marker_of(p).exists()}
+
+
+def _sixth_label_part(where: Path, n_seen: int) -> bool:
+    return "rule=" in str(where) and n_seen == 6  # cache/.../labels/rule=<id>/...: mid-chunk stage
+
+
+def _assembly_failures(where: Path, n_seen: int) -> bool:
+    return where.parent.name.startswith(".ds-") and ".failures.parquet" in where.name  # last stage
+
+
+@pytest.mark.parametrize("fails", [_sixth_label_part, _assembly_failures], ids=["label-part", "assembly"])
+def test_disk_full_mid_build_is_one_line_and_resumes_to_a_clean_builds_labels(mini_world, tmp_path, monkeypatch,
+                                                                             fails):
+    import errno
+
+    import pyarrow.parquet as pq
+
+    from tests.pipeline.labelling.test_build import _labels
+
+    real = pq.write_table
+    seen: list[Path] = []
+
+    def disk_full(table, where, *a, **kw):
+        if "rule=" in str(where):
+            seen.append(Path(where))
+        if fails(Path(where), len(seen)):  # half of it reaches the disk, then the disk is full
+            seen.append(Path(where))
+            Path(where).write_bytes(b"PAR1 half a part")
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(table, where, *a, **kw)
+
+    monkeypatch.setattr(pq, "write_table", disk_full)
+    out = tmp_path / "o"
+    res = _invoke(mini_world, out, "--workers", "0", "--chunk-size", "4")
+    assert res.exit_code == 2, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.output, res.output
+    text = lines[0]
+    failed = seen[-1].with_name(seen[-1].name.split(".tmp-")[0].lstrip("."))  # the file it was writing
+    assert f"could not write {failed} (no space left on device; " in text, text
+    assert f"free on the disk of {out.resolve()}" in text and "free some space" in text, text
+    assert "re-run the same command" in text, text
+    # Nothing a reader would take as complete: no dataset, no temp file, no part without its marker.
+    assert not list(out.glob("ds-*")) and not list(out.glob(".ds-*"))
+    assert not [p for p in out.rglob(".*") if ".tmp" in p.name], list(out.rglob(".*"))
+    assert not failed.exists() and not marker_of(failed).exists()
+    done = _parts(out)
+    assert done, "no chunk had finished before the disk filled"
+    for p in (out / "cache").rglob("part-*.parquet"):
+        assert p in done, f"{p} has no marker"
+        assert pq.read_metadata(p).num_rows == json.loads(marker_of(p).read_text())["rows"]
+
+    monkeypatch.setattr(pq, "write_table", real)  # space freed: the same command resumes
+    res = _invoke(mini_world, out, "--workers", "0", "--chunk-size", "4")
+    assert res.exit_code == 0, res.output
+    assert all(p.stat().st_ino == ino for p, ino in done.items()), "finished chunks were recomputed"
+    clean = _invoke(mini_world, tmp_path / "clean", "--workers", "0", "--chunk-size", "4")
+    assert clean.exit_code == 0, clean.output
+    [ds] = out.glob("ds-*")
+    [ref] = (tmp_path / "clean").glob("ds-*")
+    assert ds.name == ref.name and _labels(ds) == _labels(ref)
+
+
+@pytest.mark.parametrize("fault, code, needle", [
+    (KeyboardInterrupt, 130, "interrupted: the partial world was removed"),
+    (OSError(28, "No space left on device", "/x/scene.json"), 2, "could not write /x/scene.json (No space left"),
+], ids=["ctrl-c", "disk-full"])
+def test_world_interrupted_or_out_of_space_leaves_out_as_it_was(tmp_path, monkeypatch, fault, code, needle):
+    import pipeline.world.generate as gen
+
+    def write_world(tmp, *a, **kw):
+        (tmp / "v1.0-mini").mkdir()
+        (tmp / "v1.0-mini" / "scene.json").write_text("[")  # half a world
+        raise fault
+
+    monkeypatch.setattr(gen, "write_world", write_world)
+    out = tmp_path / "world"
+    res = CliRunner().invoke(app, ["world", "--out", str(out), "--quiet"])
+    assert res.exit_code == code, res.output
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "re-run the same command" in lines[0], res.stderr
+    assert "Traceback" not in res.output
+    assert not out.exists() and list(tmp_path.iterdir()) == []
