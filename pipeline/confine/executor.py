@@ -11,8 +11,9 @@ outputs, modules or caches. Each process confines itself with kernel mechanisms 
 code is loaded (:mod:`pipeline.confine.lockdown`) and reports the layers it applied; the executor
 refuses to go on when a required layer is missing. Contexts go in as plain data
 (:mod:`pipeline.confine.wire`); only validated bool masks and bounded, escaped error texts come
-back. The parent enforces the wall-clock deadlines (start, per batch) and kills the whole process
-group on a timeout, a crash, a protocol violation or oversized output; the rule's process is
+back. The parent enforces the wall-clock deadlines (start, per batch; time a rule process spent
+queued for a CPU is credited, at most doubling a deadline: :class:`_StarvationCredit`) and kills
+the whole process group on a timeout, a crash, a protocol violation or oversized output; the rule's process is
 restarted for the next batch, and after ``max_failures`` consecutive failures the rule is given
 up for the rest of the executor's life (every further sample fails with the recorded reason).
 """
@@ -204,6 +205,47 @@ class _Want:
     seq: int | None = None  # every frame must carry this sequence number
 
 
+def _runqueue_wait_s(pid: int | None) -> float | None:
+    """Seconds ``pid`` has spent runnable but waiting for a CPU (``/proc/<pid>/schedstat``, field
+    2); None where the kernel does not report it. A rule process has one thread (no clone)."""
+    if pid is None:
+        return None
+    try:
+        with open(f"/proc/{pid}/schedstat", "rb") as f:
+            return int(f.read().split()[1]) / 1e9
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+class _StarvationCredit:
+    """Deadlines count the time a rule process ran or slept, not the time it queued for a CPU.
+
+    On a loaded machine (other rule processes spinning until their own deadlines, other jobs) a
+    correct rule can be kept off the CPU for longer than its window; the time the kernel reports
+    it waited in the run queue extends its deadline, at most by one window each time the window
+    starts (so a deadline is never more than twice its wall-clock length, and a rule that spins or
+    sleeps is judged exactly as before on an idle machine)."""
+
+    def __init__(self, pids: list[int | None], windows: list[float]) -> None:
+        self.pids = pids
+        self.base = [_runqueue_wait_s(p) for p in pids]
+        self.left = list(windows)  # credit still available in the current window
+
+    def reset(self, i: int, window: float) -> None:
+        self.base[i], self.left[i] = _runqueue_wait_s(self.pids[i]), window
+
+    def extend(self, i: int, deadline: list[float], now: float) -> bool:
+        waited = _runqueue_wait_s(self.pids[i])
+        if waited is None or self.base[i] is None:
+            return False
+        credit = min(waited - self.base[i], self.left[i])
+        if credit < 0.01:
+            return False
+        self.base[i], self.left[i] = waited, self.left[i] - credit
+        deadline[i] = max(deadline[i], now) + credit
+        return True
+
+
 def _exchange(items: Sequence[tuple[RuleProcess, bytes, _Want]]) -> list[list[tuple[int, bytes]] | _Failed]:
     """Write each payload to its process and read its expected frames back, all processes
     concurrently, each under its own rolling deadline. Per item: the frames or a _Failed (and
@@ -213,6 +255,8 @@ def _exchange(items: Sequence[tuple[RuleProcess, bytes, _Want]]) -> list[list[tu
     out: list = [None] * len(items)
     frames: list[list] = [[] for _ in items]
     deadline = [now + w.first_s for _, _, w in items]
+    starved = _StarvationCredit([rp.proc.pid if rp.proc is not None else None for rp, _, _ in items],
+                                [w.first_s for _, _, w in items])
     pending_w: dict[int, memoryview] = {}
 
     def fail(i: int, reason: str) -> None:
@@ -233,6 +277,7 @@ def _exchange(items: Sequence[tuple[RuleProcess, bytes, _Want]]) -> list[list[tu
                 return
             frames[i].append(got)
             deadline[i] = time.monotonic() + w.next_s
+            starved.reset(i, w.next_s)
             if len(frames[i]) == w.count or got[0] == wire.FATAL:
                 out[i] = frames[i]
                 with contextlib.suppress(KeyError, ValueError):
@@ -252,14 +297,11 @@ def _exchange(items: Sequence[tuple[RuleProcess, bytes, _Want]]) -> list[list[tu
             fail(i, f.reason)
     try:
         while any(o is None for o in out):
-            now = time.monotonic()
-            for i, o in enumerate(out):
-                if o is None and now >= deadline[i]:
-                    fail(i, "wall-clock deadline exceeded (an endless loop, or far too slow)")
             live = [deadline[i] for i, o in enumerate(out) if o is None]
-            if not live:
-                break
-            for key, _ev in sel.select(timeout=max(0.0, min(min(live) - now, 1.0))):
+            # select first, judge deadlines after: a parent that was itself starved of CPU reads
+            # the frames that did arrive before it calls anything late
+            timeout = max(0.0, min(min(live) - time.monotonic(), 1.0))
+            for key, _ev in sel.select(timeout=timeout):
                 mode, i = key.data
                 if out[i] is not None:
                     continue
@@ -286,6 +328,10 @@ def _exchange(items: Sequence[tuple[RuleProcess, bytes, _Want]]) -> list[list[tu
                     fail(i, f"the rule process ended ({_exit_reason(rp)})")
                 except _Failed as f:
                     fail(i, f.reason)
+            now = time.monotonic()
+            for i, o in enumerate(out):
+                if o is None and now >= deadline[i] and not starved.extend(i, deadline, now):
+                    fail(i, "wall-clock deadline exceeded (an endless loop, or far too slow)")
     finally:
         sel.close()
     for i, o in enumerate(out):

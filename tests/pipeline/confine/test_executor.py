@@ -208,3 +208,47 @@ def test_close_leaves_no_process():
     pid = ex.procs["good"].proc.pid
     ex.close()
     assert pid not in _pids_of_children(os.getpid())
+
+
+def _runqueue_wait(pid: int) -> float:
+    with open(f"/proc/{pid}/schedstat") as f:
+        return int(f.read().split()[1]) / 1e9
+
+
+@pytest.mark.skipif(not os.path.exists("/proc/self/schedstat"), reason="the kernel reports no schedstat")
+def test_a_correct_rule_kept_off_the_cpu_is_not_timed_out():
+    """A rule that needs 0.1 s of CPU per sample, sharing one core with two spinning processes in
+    sessions of their own (as hostile rules spinning to their own deadlines are, or other jobs),
+    needs about 0.3 s of wall time per sample: longer than its 0.25 s window. The time it queued
+    for the CPU is credited (at most one window), so every sample succeeds; a spinning rule is
+    still stopped (the hang test above)."""
+    body = """
+    import time
+    import numpy as np
+    def check(ctx):
+        t0 = time.process_time()
+        while time.process_time() - t0 < 0.1:
+            pass
+        return np.ones(ctx.num_anchors, dtype=bool)
+    """
+    limits = ExecLimits(batch_base_s=0.0, per_sample_s=0.25, start_s=30.0)
+    spin = "import os, sys; os.sched_setaffinity(0, {int(sys.argv[1])})\nwhile True: pass"
+    with RuleExecutor([rule("busy", body)], limits) as ex:
+        ex.run([tiny_context()])  # started and warm
+        pid = ex.procs["busy"].proc.pid
+        core = min(os.sched_getaffinity(pid))
+        os.sched_setaffinity(pid, {core})
+        # own sessions: with autogroup scheduling, hogs of one session together get one share
+        hogs = [subprocess.Popen([sys.executable, "-c", spin, str(core)], start_new_session=True) for _ in range(2)]
+        try:
+            time.sleep(0.2)
+            waited0 = _runqueue_wait(pid)
+            res = ex.run([tiny_context()] * 4)["busy"]
+            assert res.ok.all(), res.errors  # (a rule process killed on a deadline is gone)
+            waited = _runqueue_wait(pid) - waited0
+        finally:
+            for h in hogs:
+                h.kill()
+                h.wait()
+    # the contention was real: the rule queued for the CPU for more than one window in all
+    assert waited > limits.per_sample_s, f"only {waited:.2f} s in the run queue: the test did not starve the rule"
