@@ -8,18 +8,74 @@ line naming the problem and the fix, and exits with status 2.
 
 from __future__ import annotations
 
-import functools
-import os
+import signal
 import sys
-from pathlib import Path
+import threading
 
-import typer
-from rich.console import Console
-from rich.markup import escape
+_HELD_SIGINT: list[int] = []
 
-from model.config import MODELS, Config, ConfigError, available_presets, load_config
 
-app = typer.Typer(
+def _hold_sigint():
+    """Record a Ctrl-C instead of raising it while modules import: a KeyboardInterrupt inside
+    `import torch` leaves it half-initialised (segfaults, aborts, tracebacks on re-import)."""
+    if threading.current_thread() is not threading.main_thread():
+        return None
+    try:
+        return signal.signal(signal.SIGINT, lambda signum, frame: _HELD_SIGINT.append(signum))
+    except (ValueError, OSError):
+        return None
+
+
+def _release_sigint(previous) -> None:
+    """Restore the handler `_hold_sigint` replaced; a Ctrl-C held meanwhile: one line, exit 130."""
+    if previous is None:
+        return
+    signal.signal(signal.SIGINT, previous)
+    if _HELD_SIGINT:
+        _HELD_SIGINT.clear()
+        sys.stderr.write("interrupted: stopped before anything was written; re-run the same command\n")
+        sys.stderr.flush()
+        raise SystemExit(130)
+
+
+_previous_sigint = _hold_sigint()
+
+import functools  # noqa: E402 - after the Ctrl-C hold
+import os  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import typer  # noqa: E402
+from rich.console import Console  # noqa: E402
+from rich.markup import escape  # noqa: E402
+
+from model.config import MODELS, Config, ConfigError, available_presets, load_config  # noqa: E402
+
+_release_sigint(_previous_sigint)
+
+
+def _preload() -> None:
+    """The heavy modules the commands import (torch and the model), under the Ctrl-C hold."""
+    previous = _hold_sigint()
+    try:
+        import model.data  # noqa: F401
+        import model.evaluate  # noqa: F401
+        import model.experiments  # noqa: F401
+        import model.priors  # noqa: F401
+        import model.runtime  # noqa: F401
+        import model.train  # noqa: F401
+    finally:
+        _release_sigint(previous)
+
+
+class _App(typer.Typer):
+    """The `shift-train` entry point: imports under the Ctrl-C hold, then runs the command."""
+
+    def __call__(self, *args, **kwargs):
+        _preload()
+        return super().__call__(*args, **kwargs)
+
+
+app = _App(
     name="shift-train",
     help=(
         "Train and evaluate SHIFT (HetSNGP with traffic-rule priors) and its baselines on the "
@@ -96,9 +152,9 @@ def _known_errors() -> tuple[type[BaseException], ...]:
     errors: tuple[type[BaseException], ...] = (ConfigError, TrainingError, FileNotFoundError)
     from model.data import ArtifactError  # manifest, schema version, invalid or unreadable files
     from model.priors import PriorError  # missing, corrupt or mismatched priors
-    from model.runtime import WriteError  # disk full, read-only, a file where a folder should be
+    from model.runtime import DeviceError, WriteError  # bad --device; disk full, read-only, ...
 
-    return (*errors, ArtifactError, PriorError, WriteError)
+    return (*errors, ArtifactError, PriorError, WriteError, DeviceError)
 
 
 def _config(preset: str, sets: list[str] | None, *, artifacts: str | None = None, model: str | None = None,
@@ -117,9 +173,33 @@ def _config(preset: str, sets: list[str] | None, *, artifacts: str | None = None
         overrides.append(f"run.device={device}")
     if quiet:
         overrides.append("run.progress=false")
+    from model.runtime import resolve_device
     from model.train import check_ranges  # negative epochs, batch size 0, lr <= 0, ...
 
-    return check_ranges(load_config(preset, [*overrides, *(sets or [])]))
+    cfg = check_ranges(load_config(preset, [*overrides, *(sets or [])]))
+    resolve_device(cfg.run.device)  # a bogus --device is refused before --out is created
+    return cfg
+
+
+def _run_state(out: Path) -> str:
+    """'' when --out holds no run; else 'a finished run' or 'an unfinished run'."""
+    out = Path(out)
+    if not out.is_dir():
+        return ""
+    markers = [out / "run.json", out / "stage1" / "run.json", out / "stage2", out / "prior", *out.glob("task*-*")]
+    if not any(m.exists() for m in markers):
+        return ""
+    finished = (out / "stage2" / "done.json").exists() or (
+        not (out / "stage2").exists() and not (out / "stage1").exists() and (out / "prior" / "prior.json").exists())
+    return "a finished run" if finished else "an unfinished (interrupted) run"
+
+
+def _refuse_existing_run(out: Path, resume: bool) -> None:
+    """Without --resume, training never goes over a run already in --out."""
+    state = "" if resume else _run_state(out)
+    if state:
+        _fail(f"--out {out} already holds {state}: pass --resume to continue it, or choose another --out "
+              f"(or delete {out}) to train from scratch")
 
 
 def _guard(fn):
@@ -155,6 +235,7 @@ def stage1(
 
     extra = [f"stage1.mode={mode}"] if mode else []
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
+    _refuse_existing_run(out, resume)
     path = run_stage1(cfg, out, resume=resume)
     err.print(f"prior written to {path}")
 
@@ -173,6 +254,7 @@ def stage2(
 
     extra = ["stage2.init_from_prior=false"] if from_scratch else []
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
+    _refuse_existing_run(out, resume)
     res = run_stage2(cfg, out, prior, resume=resume)
     err.print(f"best epoch {res.best_epoch + 1}: val NLL {res.best_value:.4f}; run dir {out}")
 
@@ -191,6 +273,7 @@ def run(
 
     extra = ["stage2.init_from_prior=false"] if from_scratch else []
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
+    _refuse_existing_run(out, resume)
     res, _ = run_full(cfg, out, resume=resume)
     err.print(f"best epoch {res.best_epoch + 1}: val NLL {res.best_value:.4f}")
     if evaluate and os.environ.get("RANK", "0") == "0":  # under torchrun: rank 0 only

@@ -208,7 +208,14 @@ def available_presets() -> list[str]:
 def _read_preset(preset: str) -> dict[str, Any]:
     path = Path(preset)
     if path.suffix == ".toml" and path.exists():
-        text = path.read_text()
+        try:
+            text = path.read_text(encoding="utf-8")
+        except UnicodeDecodeError as e:
+            raise ConfigError(f"preset {preset!r} is not UTF-8 text (byte {e.start}: {e.reason}): "
+                              "save it as UTF-8 TOML, or pass a preset name") from None
+        except OSError as e:
+            raise ConfigError(f"preset {preset!r} cannot be read ({e.strerror or e}): check the path "
+                              "and its permissions") from None
     else:
         res = resources.files("model") / "presets" / f"{preset}.toml"
         if not res.is_file():

@@ -43,6 +43,7 @@ __all__ = [
     "init_distributed",
     "library_versions",
     "os_reason",
+    "DeviceError",
     "resolve_device",
     "restore_rng",
     "seed_everything",
@@ -76,15 +77,28 @@ def init_distributed(device: torch.device) -> DistInfo:
     return DistInfo(rank, world, local)
 
 
+class DeviceError(RuntimeError):
+    """run.device / --device names no usable device (one line: the valid choices)."""
+
+
+DEVICE_CHOICES = "auto, cpu, cuda or cuda:N"
+
+
 def resolve_device(spec: str) -> torch.device:
     """'auto' -> cuda (the local rank's GPU under torchrun) when available, else cpu."""
     if spec == "auto":
         if torch.cuda.is_available():
             return torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         return torch.device("cpu")
-    dev = torch.device(spec)
+    try:
+        dev = torch.device(spec)
+    except (RuntimeError, TypeError, ValueError):
+        raise DeviceError(f"--device {spec!r} (run.device) is not a device: use {DEVICE_CHOICES}") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise DeviceError(f"--device {spec!r} (run.device) is not supported: use {DEVICE_CHOICES}")
     if dev.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError(f"run.device={spec!r} but no CUDA device is visible; use run.device=auto")
+        raise DeviceError(f"run.device={spec!r} but no CUDA device is visible; use run.device=auto "
+                          f"(or one of {DEVICE_CHOICES})")
     return dev
 
 
@@ -282,5 +296,21 @@ def library_versions() -> dict[str, str]:
         except metadata.PackageNotFoundError:
             out[name] = "missing"
     out["cuda"] = torch.version.cuda or "none"
+    # CPU float results (BLAS / oneDNN kernels) depend on the CPU model and its instruction set,
+    # so a run says which one made it: training is bit-reproducible only on the same kind.
+    out["cpu"] = cpu_model()
+    out["torch_cpu_capability"] = torch.backends.cpu.get_cpu_capability()
     out["argv"] = " ".join(sys.argv)
     return out
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``; else :func:`platform.processor`)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"

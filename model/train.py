@@ -188,8 +188,8 @@ def check_out_dir(path: Path) -> None:
 
 
 def _stage_fix(run_dir: Path) -> str:
-    return (f"delete {run_dir} to retrain that stage from scratch (the other stages are kept), or start fresh "
-            "with a new --out or without --resume")
+    return (f"delete {run_dir} and re-run with --resume to retrain that stage from scratch (the other stages "
+            "are kept), or start fresh with another --out")
 
 
 def load_checkpoint(path: Path, device: torch.device | str, keys: tuple[str, ...] = ("model", "sn")) -> dict[str, Any]:
@@ -723,7 +723,7 @@ def check_resumable(run_dir: Path, identity: dict[str, Any]) -> None:
     if why:
         raise TrainingError(
             f"{run_dir} holds a run of another configuration ({why}); --resume only continues the same run: "
-            "choose a new --out, or drop --resume to train there from scratch"
+            f"choose another --out, or delete {run_dir} to train there from scratch"
         )
 
 

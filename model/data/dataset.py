@@ -80,9 +80,13 @@ def read_manifest(root: str | Path) -> dict[str, Any]:
         raise ArtifactError(f"no {MANIFEST_NAME} in {root}{hint}: the manifest is written last, so this build is "
                             f"missing or incomplete; {_FIX} (it resumes)")
     try:
-        manifest = json.loads(path.read_text())
+        manifest = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as e:
         raise ArtifactError(f"{path} is not valid JSON ({e}); {_FIX}") from None
+    except UnicodeDecodeError as e:
+        raise ArtifactError(f"{path} is not UTF-8 text (byte {e.start}: {e.reason}); {_FIX}") from None
+    if not isinstance(manifest, dict):
+        raise ArtifactError(f"{path} holds a JSON {type(manifest).__name__}, not an object; {_FIX}")
     version = manifest.get("schema_version")
     if version != ARTIFACT_SCHEMA_VERSION:
         raise ArtifactSchemaError(

@@ -87,6 +87,31 @@ class Candidate:
         self.history.append({"at": utc_now(), "action": action, "by": by, **extra})
 
 
+#: The JSON type of every field of a stored :class:`Candidate` (lists hold objects).
+_FIELD_TYPES: dict[str, type] = {
+    "id": str, "rule_text": str, "status": str, "created_at": str, "updated_at": str, "schema": int,
+    "llm": dict, "retrieval": dict, "prompt": dict, "attempts": list, "code": str, "code_sha256": str,
+    "findings": list, "trial": dict, "trial_world": dict, "history": list, "rule": dict,
+}
+_LISTS_OF_OBJECTS = ("attempts", "findings", "history")
+
+
+def _check_record(data) -> None:
+    """Raise TypeError naming the first field of a candidate record with the wrong JSON type."""
+    if not isinstance(data, dict):
+        raise TypeError(f"expected a JSON object, got {type(data).__name__}")
+    for name, value in data.items():
+        kind = _FIELD_TYPES.get(name)
+        if kind is None:
+            continue  # an unknown field: Candidate(**data) names it
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise TypeError(f"field {name!r} is {type(value).__name__}, expected {kind.__name__}")
+        if name in _LISTS_OF_OBJECTS and not all(isinstance(v, dict) for v in value):
+            raise TypeError(f"field {name!r} must be a list of objects")
+    if "status" in data and data["status"] not in STATUSES:
+        raise TypeError(f"field 'status' is {data['status']!r}, expected one of {', '.join(STATUSES)}")
+
+
 class CandidateStore:
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
@@ -119,6 +144,7 @@ class CandidateStore:
                                  "list them with `shift-rules review --list`")
         try:
             data = json.loads(path.read_text())
+            _check_record(data)
             return Candidate(**data)
         except (json.JSONDecodeError, UnicodeDecodeError, TypeError) as e:
             raise CandidateError(f"{path} is corrupt ({e}); regenerate the candidate with "

@@ -11,7 +11,11 @@ cache of the corpus, so deleting the folder loses nothing.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +39,47 @@ def unreadable(path: Path, exc: BaseException) -> IndexUnreadable:
     return IndexUnreadable(
         f"the retrieval index {path / 'chroma.sqlite3'} cannot be read ({why}): delete {path} and "
         "re-run; it is rebuilt from the corpus (map API, schema, approved rules)")
+
+
+@contextlib.contextmanager
+def _panics_reported(path: Path):
+    """Chroma's calls, with a Rust panic (and what Rust's panic hook writes straight to file
+    descriptor 2) turned into the one :class:`IndexUnreadable` line; any other stderr output of
+    the calls is passed on unchanged."""
+    try:
+        saved = os.dup(2)
+    except OSError:  # no stderr to guard
+        saved = None
+    buf = tempfile.TemporaryFile() if saved is not None else None  # noqa: SIM115 (closed below)
+    if buf is not None:
+        sys.stderr.flush()
+        os.dup2(buf.fileno(), 2)
+    panicked = False
+    try:
+        yield
+    except InternalError as exc:  # "file is not a database", "database disk image is malformed"
+        raise unreadable(path, exc) from None
+    except BaseException as exc:
+        if not _is_panic(exc):
+            raise
+        panicked = True
+        raise unreadable(path, exc) from None
+    finally:
+        if buf is not None:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            buf.seek(0)
+            text = buf.read()
+            buf.close()
+            if text and not panicked:
+                os.write(2, text)
+
+
+def _is_panic(exc: BaseException) -> bool:
+    """A Rust panic inside Chroma (e.g. non-UTF-8 text in ``chroma.sqlite3``): pyo3's
+    ``PanicException`` derives from BaseException, so ``except Exception`` does not see it."""
+    return type(exc).__name__ == "PanicException"
 
 
 @dataclass(frozen=True)
@@ -61,11 +106,9 @@ class RetrievalIndex:
         self.path.mkdir(parents=True, exist_ok=True)
         self.ef = embedding_function
         self.embedder_id = embedder_id(embedding_function)
-        try:
+        with _panics_reported(self.path):
             self._client = chromadb.PersistentClient(
                 path=str(self.path), settings=Settings(anonymized_telemetry=False, allow_reset=False))
-        except InternalError as exc:  # "file is not a database", "database disk image is malformed"
-            raise unreadable(self.path, exc) from None
         self._col = None
         self.rebuilt = False
 
@@ -81,10 +124,8 @@ class RetrievalIndex:
 
     def ensure(self, corpus: Corpus) -> RetrievalIndex:
         """Open the collection; rebuild it if the corpus hash or the embedder differ."""
-        try:
+        with _panics_reported(self.path):
             return self._ensure(corpus)
-        except InternalError as exc:
-            raise unreadable(self.path, exc) from None
 
     def _ensure(self, corpus: Corpus) -> RetrievalIndex:
         meta = self._stored_metadata()

@@ -8,6 +8,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from pipeline.cli import _sigint
 from pipeline.labelling.manifest import BuildError
 
 _err = Console(stderr=True)
@@ -16,7 +17,9 @@ _err = Console(stderr=True)
 def _fail(msg: str) -> None:
     """One line on stderr and exit 2 (bad input or a condition the user can fix); see
     pipeline/cli/README.md, "Exit codes"."""
-    _err.print(f"[bold red]error:[/] {msg}", highlight=False, soft_wrap=True, markup=True)
+    from rich.markup import escape
+
+    _err.print(f"[bold red]error:[/] {escape(msg)}", highlight=False, soft_wrap=True, markup=True)
     raise typer.Exit(code=2)
 
 
@@ -49,40 +52,47 @@ def build(
     Exit codes: 0 built; 2 bad input, a failing rule or a full/read-only disk (one line with the
     fix); 130 interrupted (finished chunks kept, re-run to resume).
     """
-    from pipeline.labelling.job import BuildConfig, default_rules_dir
-    from pipeline.labelling.job import build as run_build
+    try:
+        _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
+        from pipeline.labelling.job import BuildConfig, default_rules_dir
+        from pipeline.labelling.job import build as run_build
+        # (default_rules_dir imports the rule kit and shapely: still start-up)
 
-    cfg = BuildConfig(
-        dataroot=str(dataroot),
-        version=version,
-        out=str(out),
-        rules_dir=str(rules_dir if rules_dir is not None else default_rules_dir()),
-        rules=tuple(r.strip() for r in rules.split(",") if r.strip()) if rules else None,
-        raster=raster,
-        renderer=renderer,
-        anchors_k=anchors_k,
-        anchors_pkl=str(anchors_pkl) if anchors_pkl else None,
-        standstill_anchor=standstill_anchor,
-        workers=workers,
-        scheduler=scheduler,
-        seed=seed,
-        chunk_size=chunk_size,
-        limit=limit,
-        quiet=quiet,
-        max_rule_failures=max_rule_failures,
-    )
+        cfg = BuildConfig(
+            dataroot=str(dataroot),
+            version=version,
+            out=str(out),
+            rules_dir=str(rules_dir if rules_dir is not None else default_rules_dir()),
+            rules=tuple(r.strip() for r in rules.split(",") if r.strip()) if rules else None,
+            raster=raster,
+            renderer=renderer,
+            anchors_k=anchors_k,
+            anchors_pkl=str(anchors_pkl) if anchors_pkl else None,
+            standstill_anchor=standstill_anchor,
+            workers=workers,
+            scheduler=scheduler,
+            seed=seed,
+            chunk_size=chunk_size,
+            limit=limit,
+            quiet=quiet,
+            max_rule_failures=max_rule_failures,
+        )
+    except KeyboardInterrupt:
+        from pipeline.cli._sigint import STOPPED_EARLY
+
+        _err.print(STOPPED_EARLY, highlight=False, soft_wrap=True, markup=False)
+        raise typer.Exit(code=130) from None
+
     try:
         result = run_build(cfg)
     except BuildError as exc:
         _fail(str(exc))
     except OSError as exc:  # not a full or read-only disk (those are BuildErrors): still one line
-        from rich.markup import escape
-
-        _fail(escape(f"{exc.filename or out}: {exc.strerror or exc}; check the path and the permissions, then "
-                     f"re-run the same command (finished chunks are kept in {out}/cache/)"))
+        _fail(f"{exc.filename or out}: {exc.strerror or exc}; check the path and the permissions, then "
+              f"re-run the same command (finished chunks are kept in {out}/cache/)")
     except KeyboardInterrupt:
         _err.print(f"interrupted: finished chunks are kept in {out}/cache/; re-run the same command to resume",
-                   highlight=False)
+                   highlight=False, soft_wrap=True, markup=False)
         raise typer.Exit(code=130) from None
     m = result.manifest
     c = m["counts"]
@@ -101,6 +111,7 @@ def stats(
 ) -> None:
     """Rule statistics with DuckDB: compliance per rule x split x city, activity, and informativeness
     (how often the ground-truth anchor violates each rule)."""
+    _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
     from pipeline.labelling.stats import compute_stats
 
     try:

@@ -2,9 +2,19 @@
 
 from __future__ import annotations
 
-import typer
+from pipeline.cli import _sigint
 
-from pipeline.cli import build_cmd, world_cmd
+# A Ctrl-C during the imports below and typer's set-up: one line and exit 130, not a traceback
+# (held until the command's body has its own handler: each command calls _sigint.release first
+# thing inside its try block, so no instant is left where typer would turn it into a silent 130).
+_sigint.hold()
+try:
+    import typer
+
+    from pipeline.cli import build_cmd, world_cmd
+except BaseException:
+    _sigint.release()
+    raise
 
 app = typer.Typer(
     name="shift-label",
@@ -17,6 +27,13 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+
+
+@app.callback()
+def _start() -> None:
+    """(A group, so `shift-label <command>`; SIGINT stays held until the command's body.)"""
+
+
 world_cmd.register(app)
 build_cmd.register(app)
 

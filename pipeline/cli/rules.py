@@ -21,14 +21,20 @@ kept.
 
 from __future__ import annotations
 
-import functools
-import sys
-from collections.abc import Callable
-from pathlib import Path
-from typing import TypeVar
+from pipeline.cli import _sigint
 
-import typer
-from rich.console import Console
+_sigint.hold()  # a Ctrl-C during the imports below: one line and exit 130, not a traceback
+try:
+    import functools
+    import sys
+    from collections.abc import Callable
+    from pathlib import Path
+    from typing import TypeVar
+
+    import typer
+    from rich.console import Console
+finally:
+    _sigint.release()
 
 app = typer.Typer(
     name="shift-rules",

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from pipeline.cli import _sigint
+
 PRESET_HELP = "mini (the 10 v1.0-mini scenes, seconds), small (~100 trainval scenes), full (all 850 trainval scenes)."
 
 
@@ -32,8 +34,14 @@ def world(
 
     Boston drives on the right over a grid with signalised and stop-sign junctions; the three Singapore maps drive on the left with curved roads, T-junctions, a yield merge, a roundabout and a five-leg junction. Traffic obeys hidden signal phases, stop signs, yields and pedestrians, except a small recorded fraction of violations (DIR/shift_world/violations.json). The result loads with NuScenes, NuScenesMap, PredictHelper and get_prediction_challenge_split unmodified; the write is atomic (a hidden sibling directory renamed at the end).
     """
-    from pipeline.world.generate import WorldError, generate_world
+    try:
+        _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
+        from pipeline.world.generate import WorldError, generate_world
+    except KeyboardInterrupt:
+        from pipeline.cli._sigint import STOPPED_EARLY
 
+        typer.echo(STOPPED_EARLY, err=True)
+        raise typer.Exit(130) from None
     try:
         s = generate_world(
             out, preset=preset, seed=seed, force=force, workers=workers or None, progress=not quiet

@@ -53,4 +53,47 @@ def diagnose_tables(dataroot: Path, version: str, exc: BaseException) -> BuildEr
         if not isinstance(data, list) or not all(isinstance(r, dict) and isinstance(r.get("token"), str) for r in data):
             return BuildError(f"table file {path} has the wrong shape: expected a JSON list of records that "
                               f"each have a \"token\"; {_FIX_TABLES}")
+        if path.stem in REQUIRED_FIELDS:
+            problem = _field_problem(path, data, path.stem)
+            if problem is not None:
+                return problem
     return BuildError(f"the devkit cannot load {version} from {dataroot}: {type(exc).__name__}: {exc}; {_FIX_TABLES}")
+
+
+#: The fields of each table record that the build reads (beyond ``token``), with their JSON type;
+#: every nuScenes v1.0 table has them.
+REQUIRED_FIELDS: dict[str, dict[str, type | tuple[type, ...]]] = {
+    "scene": {"name": str, "first_sample_token": str, "log_token": str},
+    "log": {"location": str},
+    "sample": {"timestamp": int, "scene_token": str, "next": str, "prev": str},
+    "sample_annotation": {"sample_token": str, "instance_token": str, "translation": list, "size": list,
+                          "rotation": list, "next": str, "prev": str},
+    "instance": {"category_token": str},
+    "category": {"name": str},
+}
+
+
+def _field_problem(path: Path, records, table: str) -> BuildError | None:
+    if not isinstance(records, list):
+        return None
+    for i, rec in enumerate(records):
+        if not isinstance(rec, dict):
+            return None  # the shape check of diagnose_tables names it
+        for name, kind in REQUIRED_FIELDS[table].items():
+            if name not in rec:
+                return BuildError(f"table file {path}: record {i} (token {rec.get('token')!r}) has no \"{name}\" "
+                                  f"field, which every {table} record needs; {_FIX_TABLES}")
+            if not isinstance(rec[name], kind) or isinstance(rec[name], bool):
+                return BuildError(f"table file {path}: record {i} (token {rec.get('token')!r}) has a "
+                                  f"\"{name}\" of type {type(rec[name]).__name__}, expected "
+                                  f"{getattr(kind, '__name__', kind)}; {_FIX_TABLES}")
+    return None
+
+
+def check_table_fields(dataroot: Path, version: str, nusc) -> None:
+    """The tables the devkit loaded (``nusc.<table>``) have the fields the build reads
+    (:data:`REQUIRED_FIELDS`): a record without one is one BuildError naming the file and field."""
+    for table in REQUIRED_FIELDS:
+        problem = _field_problem(dataroot / version / f"{table}.json", getattr(nusc, table, None), table)
+        if problem is not None:
+            raise problem

@@ -30,6 +30,7 @@ the build with one error naming it, and the manifest's timings separate that sta
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import shutil
@@ -281,7 +282,12 @@ def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
 
 def _write_npy_atomic(arr: np.ndarray, path: Path) -> None:
     with atomic_target(path) as tmp, open(tmp, "wb") as fh:
-        np.save(fh, arr)
+        try:
+            np.save(fh, arr)
+        except OSError as exc:
+            if exc.errno is None and "requested and" in str(exc):  # numpy's short write: the disk is full
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp)) from None
+            raise
 
 
 def _write_marker(part: Path, rows: int, failures: list[Failure], extra: dict | None = None) -> None:
@@ -773,6 +779,65 @@ def build(cfg: BuildConfig) -> BuildResult:
             raise write_failed(exc, out) from None
 
 
+def _datasets_of(out: Path, base_dir: Path) -> list[Path]:
+    """The published ``ds-*`` directories whose files are hard links into ``base_dir``."""
+    found = []
+    rel = str(base_dir.relative_to(out))
+    for d in sorted(out.glob("ds-*")):
+        try:
+            m = json.loads((d / "manifest.json").read_text())
+            linked = m["config"]["base_cache"] == rel
+        except Exception:  # unreadable manifest: it may be linked, name it too
+            linked = d.is_dir()
+        if linked:
+            found.append(d)
+    return found
+
+
+@contextlib.contextmanager
+def _cache_file(out: Path, base_dir: Path, *paths: Path):
+    """Turn a corrupt (truncated, garbled) file of an earlier build's cache into one BuildError.
+
+    The published dataset files are hard links to the cache copies, so the fix names both."""
+    try:
+        yield
+    except BuildError:
+        raise
+    except OSError as exc:
+        if is_write_error(exc):
+            raise
+        raise _corrupt(out, base_dir, paths, exc) from None
+    except Exception as exc:  # JSONDecodeError, ArrowInvalid, numpy's EOF ValueError, a missing key
+        raise _corrupt(out, base_dir, paths, exc) from None
+
+
+def _corrupt(out: Path, base_dir: Path, paths: tuple[Path, ...], exc: BaseException) -> BuildError:
+    names = " or ".join(str(p) for p in paths)
+    dirs = [str(base_dir)] + [str(d) for d in _datasets_of(out, base_dir)]
+    what = dirs[0] if len(dirs) == 1 else ", ".join(dirs[:-1]) + " and " + dirs[-1]
+    return BuildError(
+        f"{names} of an earlier build is unreadable ({format_exception(exc)}); delete {what} "
+        f"and re-run the same command (it is rebuilt)"
+    )
+
+
+def _read_manifest(ds_dir: Path) -> dict:
+    path = ds_dir / "manifest.json"
+    try:
+        m = json.loads(path.read_text())
+        if not isinstance(m, dict) or not isinstance(m.get("counts"), dict) or not isinstance(m.get("anchors"), dict) \
+                or not isinstance(m.get("rules"), list):
+            raise ValueError("not a dataset manifest")
+        m["counts"]["samples"], m["counts"]["failures"], m["anchors"]["K"], m["anchors"]["epsilon"]  # noqa: B018
+        m["anchors"]["source"], [r["id"] for r in m["rules"]]  # noqa: B018
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise BuildError(
+            f"{path} is unreadable ({format_exception(exc)}); delete {ds_dir} and re-run the same "
+            f"command (it is re-assembled from {ds_dir.parent / 'cache'})"
+        ) from None
+    return m
+
+
 def _build_locked(cfg: BuildConfig, validated, raster: RasterConfig, t_start: float) -> BuildResult:
     timings: dict[str, float] = {}
     dataroot, rules_dir, rules = validated
@@ -795,20 +860,28 @@ def _build_locked(cfg: BuildConfig, validated, raster: RasterConfig, t_start: fl
             from pipeline.labelling.inputs import diagnose_tables
 
             raise diagnose_tables(dataroot, cfg.version, exc) from None
+        from pipeline.labelling.inputs import check_table_fields
+
+        check_table_fields(dataroot, cfg.version, nusc)
         _build_base(cfg, nusc, helper, dataroot, base_dir, raster, timings)
         del nusc, helper
     else:
-        prev = json.loads((base_dir / "base.json").read_text())
-        timings.update({k: 0.0 for k in prev.get("timings_s", {})})
+        with _cache_file(out, base_dir, base_dir / "base.json"):
+            prev = json.loads((base_dir / "base.json").read_text())
+            timings.update({k: 0.0 for k in prev.get("timings_s", {})})
         _say(cfg, f"reusing samples and anchors from {base_dir.relative_to(out)}")
-    aset: AnchorSet = read_anchors(base_dir)
-    samples = pq.read_table(base_dir / "samples.parquet")
+    with _cache_file(out, base_dir, base_dir / "anchors.npy", base_dir / "anchors.json"):
+        aset: AnchorSet = read_anchors(base_dir)
+    with _cache_file(out, base_dir, base_dir / "samples.parquet"):
+        samples = pq.read_table(base_dir / "samples.parquet")
+    with _cache_file(out, base_dir, base_dir / "sample_failures.parquet"):  # read again when assembling
+        pq.read_table(base_dir / "sample_failures.parquet")
 
     ds_id = dataset_id(identity, aset.sha256, [(r.id, r.sha256) for r in rules], raster.as_dict())
     ds_dir = out / ds_id
     if (ds_dir / "manifest.json").exists():
         _say(cfg, f"{ds_id} is already built")
-        return BuildResult(ds_dir, ds_id, json.loads((ds_dir / "manifest.json").read_text()))
+        return BuildResult(ds_dir, ds_id, _read_manifest(ds_dir))
 
     pending, skipped, layout = _plan_chunks(samples, cfg, dataroot, rules_dir, base_dir, rules, raster)
     n_pending = sum(len(s.tokens) for s in pending)
@@ -893,8 +966,9 @@ def _assemble_into(tmp, cfg, out, ds_dir, base_dir, samples, aset, rules, raster
     for name in ("anchors.npy", "anchors.json", "samples.parquet"):
         _link(base_dir / name, tmp / name)
     failures: list[Failure] = []
-    f_samples = pq.read_table(base_dir / "sample_failures.parquet").to_pylist()
-    failures += [Failure(**f) for f in f_samples]
+    with _cache_file(out, base_dir, base_dir / "sample_failures.parquet"):
+        f_samples = pq.read_table(base_dir / "sample_failures.parquet").to_pylist()
+        failures += [Failure(**f) for f in f_samples]
     label_rows: dict[str, int] = {}
     for split, shard, _n in layout:
         rp = raster_part(base_dir, split, shard)
@@ -941,7 +1015,7 @@ def _assemble_into(tmp, cfg, out, ds_dir, base_dir, samples, aset, rules, raster
     atomic_write_json(tmp / "manifest.json", manifest)
     if (ds_dir / "manifest.json").exists():  # published meanwhile: never replace a complete dataset
         shutil.rmtree(tmp)
-        return json.loads((ds_dir / "manifest.json").read_text())
+        return _read_manifest(ds_dir)
     if ds_dir.exists():  # an incomplete earlier assembly (no manifest): replace it
         shutil.rmtree(ds_dir)
     os.replace(tmp, ds_dir)

@@ -139,7 +139,7 @@ def test_resume_refuses_a_run_of_another_configuration(tiny_artifacts, tmp_path)
     best = tmp_path / "run" / "stage2" / "best.pt"
     before = best.stat().st_mtime_ns
     changed = cfg_for(tiny_artifacts, "model.name=covernet", "stage2.lr=0.05")
-    with pytest.raises(TrainingError, match=r"another configuration \(stage2\.lr: 0\.0 -> 0\.05\).*new --out"):
+    with pytest.raises(TrainingError, match=r"another configuration \(stage2\.lr: 0\.0 -> 0\.05\).*another --out, or delete"):
         run_full(changed, tmp_path / "run", resume=True)
     moved = tmp_path / "elsewhere" / tiny_artifacts.name
     shutil.copytree(tiny_artifacts, moved)

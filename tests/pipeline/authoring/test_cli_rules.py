@@ -297,3 +297,19 @@ def test_corrupt_trial_world_is_one_clear_error(workspace, stub, mini_world, tmp
     r = invoke(*generate_args(workspace, stub, "--dataroot", broken))
     assert r.exit_code == 2 and "cannot load the trial world" in r.output
     assert "Traceback" not in r.output and stub.chat_requests == []
+
+
+@pytest.mark.parametrize("record", [
+    {"id": 5, "rule_text": ["a"], "status": 7, "attempts": "x"},
+    {"id": "c5", "rule_text": "a", "status": "pending", "attempts": ["x"]},
+    {"id": "c5", "rule_text": "a", "status": "unheard-of"},
+    [1, 2],
+])
+def test_candidate_with_wrong_field_types_is_one_corrupt_line(workspace, record):
+    d = workspace / "data" / "rule_candidates" / "c5"
+    d.mkdir(parents=True)
+    (d / "candidate.json").write_text(json.dumps(record))
+    for args in (["review", "--list"], ["review", "c5"]):
+        r = runner.invoke(app, [*args, "--workspace", str(workspace)])
+        assert r.exit_code == 2, (args, r.output, r.exception)
+        assert "is corrupt" in r.output and "candidate.json" in r.output and "Traceback" not in r.output, r.output

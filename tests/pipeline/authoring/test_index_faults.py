@@ -60,14 +60,32 @@ def _one_error_line(r, db: Path) -> str:
     return text
 
 
-@pytest.mark.parametrize("damage", [_not_utf8, _truncated], ids=["not-utf8", "truncated"])
+def _metadata_not_utf8(db: Path) -> None:  # Chroma's Rust sysdb panics (PanicException) reading it
+    import sqlite3
+
+    con = sqlite3.connect(db)
+    with con:
+        con.execute("update collection_metadata set str_value=CAST(x'ff80' AS TEXT)")
+    con.close()
+
+
+@pytest.mark.parametrize("damage", [_not_utf8, _truncated, _metadata_not_utf8],
+                         ids=["not-utf8", "truncated", "metadata-not-utf8"])
 def test_unreadable_index_is_one_line_naming_the_file_and_the_fix(workspace, built_index, damage):
     damage(built_index)
     damaged = built_index.read_bytes()
     args = ("index", "--workspace", workspace, "--embedder", "hashing")
     _one_error_line(invoke(*args), built_index)  # a store this process had opened
     _one_error_line(run_cli(*args), built_index)  # a fresh process opening it
-    assert built_index.read_bytes() == damaged  # reported, not silently deleted
+    if damage is _metadata_not_utf8:  # SQLite's change counter moves when Chroma opens it; the data stays
+        import sqlite3
+
+        con = sqlite3.connect(built_index)
+        assert con.execute("select count(*) from collection_metadata where str_value=CAST(x'ff80' AS TEXT)"
+                           ).fetchone()[0] > 0
+        con.close()
+    else:
+        assert built_index.read_bytes() == damaged  # reported, not silently deleted
     shutil.rmtree(built_index.parent)  # the fix the line names
     r = run_cli(*args)
     assert r.returncode == 0 and "rebuilt" in r.stdout, r.stdout + r.stderr

@@ -1,0 +1,36 @@
+"""Ctrl-C a moment after `shift-label` starts (while it is still importing): exit 130 with one
+`interrupted:` line on stderr, never a KeyboardInterrupt traceback nor an empty stderr."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+ENTRY = "import sys; from pipeline.cli.label import app; sys.exit(app())"  # what the console script runs
+
+
+@pytest.mark.parametrize("command", ["world", "build"])
+def test_sigint_early_is_one_interrupted_line(tmp_path, command, mini_world):
+    for i, delay in enumerate((0.1, 0.3, 0.6, 1.0, 1.5)):
+        out = tmp_path / f"o{i}"
+        args = (["world", "--preset", "mini", "--out", str(out), "--workers", "1", "--quiet"] if command == "world"
+                # a real build (seconds of work), so the signal never coincides with a quick refusal
+                else ["build", "--dataroot", str(mini_world), "--version", "v1.0-mini", "--out", str(out),
+                      "--workers", "0", "--limit", "8", "--anchors-k", "6", "--raster", "test", "--quiet"])
+        p = subprocess.Popen([sys.executable, "-c", ENTRY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True)
+        time.sleep(delay)
+        p.send_signal(signal.SIGINT)
+        _, err = p.communicate(timeout=120)
+        assert "Traceback" not in err, (delay, err)
+        if p.returncode in (0, 2) or err.startswith("error:"):  # it finished (or refused the missing
+            continue  # dataroot) before the signal; one arriving during the interpreter's exit gives -2
+        assert p.returncode == 130, (delay, p.returncode, err)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith("interrupted:"), (delay, err)
+        if command == "world":
+            assert not out.exists()
