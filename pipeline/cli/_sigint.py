@@ -39,3 +39,12 @@ def release(exit_with=SystemExit) -> None:
         sys.stderr.write(STOPPED_EARLY + "\n")
         sys.stderr.flush()
         raise exit_with(130)
+
+
+def restore() -> None:
+    """Restore the handler :func:`hold` replaced, dropping a held SIGINT (the process is ending
+    or the caller goes on); a no-op once released."""
+    _pending.clear()
+    if _previous:
+        prev = _previous.pop()
+        signal.signal(signal.SIGINT, prev if prev is not None else signal.default_int_handler)

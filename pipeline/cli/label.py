@@ -4,19 +4,31 @@ from __future__ import annotations
 
 from pipeline.cli import _sigint
 
-# A Ctrl-C during the imports below and typer's set-up: one line and exit 130, not a traceback
-# (held until the command's body has its own handler: each command calls _sigint.release first
-# thing inside its try block, so no instant is left where typer would turn it into a silent 130).
+# A Ctrl-C during the imports below: one line and exit 130, not a traceback. Released when the
+# module is imported (importing it, e.g. in a test or a notebook, leaves Ctrl-C as it was), held
+# again by `app()` until the command's body has its own handler (each command calls
+# _sigint.release first thing inside its try block), so typer never turns it into a silent 130.
 _sigint.hold()
 try:
     import typer
 
     from pipeline.cli import build_cmd, world_cmd
-except BaseException:
+finally:
     _sigint.release()
-    raise
 
-app = typer.Typer(
+
+class _App(typer.Typer):
+    """The `shift-label` entry point: SIGINT held from the call until the command's body."""
+
+    def __call__(self, *args, **kwargs):
+        _sigint.hold()
+        try:
+            return super().__call__(*args, **kwargs)
+        finally:
+            _sigint.restore()  # no command ran (--help, a usage error): as it was
+
+
+app = _App(
     name="shift-label",
     help=(
         "Build the data of SHIFT: generate the embedded nuScenes-format world (`world`), label every "

@@ -34,3 +34,12 @@ def test_sigint_early_is_one_interrupted_line(tmp_path, command, mini_world):
         assert len(lines) == 1 and lines[0].startswith("interrupted:"), (delay, err)
         if command == "world":
             assert not out.exists()
+
+
+def test_importing_the_clis_leaves_ctrl_c_alone():
+    """Importing a CLI module (a test, a notebook) must not leave SIGINT held: only running the
+    command holds it, until the command's own handler is in place."""
+    code = ("import signal, pipeline.cli.label, pipeline.cli.rules, model.cli; "
+            "h = signal.getsignal(signal.SIGINT); print(h is signal.default_int_handler, h)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.stdout.startswith("True"), out.stdout + out.stderr
