@@ -94,7 +94,8 @@ def test_ctrl_c_early_in_shift_train(art, tmp_path):
             cmd = [sys.executable, "-m", "model.cli", "run", "-a", str(art), "-o", str(tmp_path / f"r{delay}"),
                    "-q", "-m", "covernet", *SETS, "--set", "stage2.epochs=100000", "--set", "stage2.patience=100000"]
             procs.append((delay, time.monotonic(), subprocess.Popen(
-                cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)))
+                cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))))  # also under nohup &
         try:
             for delay, start, proc in procs:
                 time.sleep(max(0.0, start + delay - time.monotonic()))

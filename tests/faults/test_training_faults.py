@@ -218,7 +218,9 @@ def test_a_real_sigint_to_shift_train(art, tmp_path):
     cmd = [sys.executable, "-m", "model.cli", "stage2", "-a", str(art), "-o", str(run), "-m", "covernet", *SETS,
            "--set", "stage2.epochs=100000", "--set", "stage2.patience=100000"]
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT at its default in the child, also where the suite runs with it ignored (nohup ... &)
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.monotonic() + 120
         while not (run / "stage2" / "last.pt").exists():

@@ -28,6 +28,8 @@ def test_interrupted_atomic_saves_leave_no_temp_and_a_complete_file(tmp_path):
     path = tmp_path / "last.pt"
     payload = {"w": torch.arange(20_000, dtype=torch.float32)}
     old = signal.signal(signal.SIGALRM, _interrupt)
+    # Python's own Ctrl-C handler, also where the suite was started with SIGINT ignored (nohup &)
+    old_int = signal.signal(signal.SIGINT, signal.default_int_handler)
     rng = random.Random(0)
     interrupted = 0
     try:
@@ -49,4 +51,5 @@ def test_interrupted_atomic_saves_leave_no_temp_and_a_complete_file(tmp_path):
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, old)
+        signal.signal(signal.SIGINT, old_int)
     assert interrupted > 30, f"only {interrupted} of 300 saves were interrupted: the test did not exercise the race"

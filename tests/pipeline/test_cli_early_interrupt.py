@@ -10,6 +10,13 @@ import time
 
 import pytest
 
+
+def _ctrl_c_default() -> None:
+    """In the child: SIGINT back to its default, also where the suite itself was started with
+    SIGINT ignored (``nohup ... &``), which every child would inherit."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 ENTRY = "import sys; from pipeline.cli.label import app; sys.exit(app())"  # what the console script runs
 
 
@@ -22,7 +29,7 @@ def test_sigint_early_is_one_interrupted_line(tmp_path, command, mini_world):
                 else ["build", "--dataroot", str(mini_world), "--version", "v1.0-mini", "--out", str(out),
                       "--workers", "0", "--limit", "8", "--anchors-k", "6", "--raster", "test", "--quiet"])
         p = subprocess.Popen([sys.executable, "-c", ENTRY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True)
+                             text=True, preexec_fn=_ctrl_c_default)
         time.sleep(delay)
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=120)
@@ -39,7 +46,9 @@ def test_sigint_early_is_one_interrupted_line(tmp_path, command, mini_world):
 def test_importing_the_clis_leaves_ctrl_c_alone():
     """Importing a CLI module (a test, a notebook) must not leave SIGINT held: only running the
     command holds it, until the command's own handler is in place."""
-    code = ("import signal, pipeline.cli.label, pipeline.cli.rules, model.cli; "
-            "h = signal.getsignal(signal.SIGINT); print(h is signal.default_int_handler, h)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    code = ("import signal; before = signal.getsignal(signal.SIGINT); "
+            "import pipeline.cli.label, pipeline.cli.rules, model.cli; "
+            "after = signal.getsignal(signal.SIGINT); print(after is before, before, after)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         preexec_fn=_ctrl_c_default)
     assert out.stdout.startswith("True"), out.stdout + out.stderr
