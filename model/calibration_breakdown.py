@@ -30,8 +30,9 @@ Per stratum s (samples S, n_s = |S|), for the raw and the calibrated probabiliti
   count-weighted contribution restricted to S. Over a partition these sum to *at least* the overall
   ECE (triangle inequality per bin), with equality iff in every bin the strata's gaps have the same
   sign; the excess is error that cancels between strata within a bin;
-- ``ece_attribution`` = ``Σ_b sign(G_b) · Σ_{i∈S∩b} (acc_i − conf_i) / N`` with ``G_b`` the
-  bin's gap over *all* N samples: an exact additive split, ``Σ_s ece_attribution_s = ECE`` over
+- ``ece_attribution`` = ``Σ_b sign(G_b) · Σ_{i∈S∩b} (acc_i − conf_i) / N`` with
+  ``G_b = Σ_{i∈b} (acc_i − conf_i)`` over *all* N samples (accuracy minus confidence: the opposite
+  sign of ``gap``): an exact additive split, ``Σ_s ece_attribution_s = ECE`` over
   each partition (a stratum whose error cancels the bin's majority gets a negative share).
 
 ``bins`` (all samples): per bin its range ``(lo, hi]``, count, mean confidence and accuracy (NaN
@@ -64,19 +65,13 @@ NAN_VELOCITY_BIT = 1
 def velocities(root: Path, sample_idx: np.ndarray) -> np.ndarray:
     """``velocity`` [N] float32 (m/s) of the samples ``sample_idx`` from ``root/samples.parquet``,
     NaN where it is unknown (NaN in the table, or ``state_nan_mask`` bit 0 set)."""
-    import pyarrow.parquet as pq
+    from model.data.dataset import sample_columns
 
-    path = Path(root) / "samples.parquet"
-    names = pq.read_schema(path).names
-    cols = ["sample_idx", "velocity"] + (["state_nan_mask"] if "state_nan_mask" in names else [])
-    t = pq.read_table(path, columns=cols)
-    idx = t["sample_idx"].to_numpy().astype(np.int64)
-    v = t["velocity"].to_numpy(zero_copy_only=False).astype(np.float32)
-    if "state_nan_mask" in names:
-        v = np.where(t["state_nan_mask"].to_numpy().astype(np.int64) & NAN_VELOCITY_BIT, np.nan, v)
-    by_idx = np.full(int(idx.max()) + 1, np.nan, dtype=np.float32)
-    by_idx[idx] = v
-    return by_idx[np.asarray(sample_idx, dtype=np.int64)]
+    cols = sample_columns(root, sample_idx, ("velocity", "state_nan_mask"))
+    v = cols["velocity"].astype(np.float32)
+    if "state_nan_mask" in cols:
+        v = np.where(cols["state_nan_mask"].astype(np.int64) & NAN_VELOCITY_BIT, np.nan, v).astype(np.float32)
+    return v
 
 
 def _motion(velocity: np.ndarray) -> dict[str, np.ndarray]:

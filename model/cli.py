@@ -8,37 +8,21 @@ line naming the problem and the fix, and exits with status 2.
 
 from __future__ import annotations
 
-import signal
 import sys
-import threading
 
-_HELD_SIGINT: list[int] = []
-
-
-def _hold_sigint():
-    """Record a Ctrl-C instead of raising it while modules import: a KeyboardInterrupt inside
-    `import torch` leaves it half-initialised (segfaults, aborts, tracebacks on re-import)."""
-    if threading.current_thread() is not threading.main_thread():
-        return None
-    try:
-        return signal.signal(signal.SIGINT, lambda signum, frame: _HELD_SIGINT.append(signum))
-    except (ValueError, OSError):
-        return None
+from model._sigint import HeldSigint
 
 
-def _release_sigint(previous) -> None:
-    """Restore the handler `_hold_sigint` replaced; a Ctrl-C held meanwhile: one line, exit 130."""
-    if previous is None:
-        return
-    signal.signal(signal.SIGINT, previous)
-    if _HELD_SIGINT:
-        _HELD_SIGINT.clear()
+def _report_held(held: HeldSigint) -> None:
+    """Stop holding Ctrl-C; one that came meanwhile is one line and exit 130."""
+    if held.stop():
         sys.stderr.write("interrupted: stopped before anything was written; re-run the same command\n")
         sys.stderr.flush()
         raise SystemExit(130)
 
 
-_previous_sigint = _hold_sigint()
+# A Ctrl-C while the modules below import: recorded, reported once they are in (never a traceback).
+_held = HeldSigint().start()
 
 import functools  # noqa: E402 - after the Ctrl-C hold
 import os  # noqa: E402
@@ -50,12 +34,13 @@ from rich.markup import escape  # noqa: E402
 
 from model.config import MODELS, Config, ConfigError, available_presets, load_config  # noqa: E402
 
-_release_sigint(_previous_sigint)
+_report_held(_held)
 
 
 def _preload() -> None:
-    """The heavy modules the commands import (torch and the model), under the Ctrl-C hold."""
-    previous = _hold_sigint()
+    """The heavy modules the commands import (torch and the model), under the Ctrl-C hold: a
+    KeyboardInterrupt inside ``import torch`` leaves it half-initialised (segfaults, aborts)."""
+    held = HeldSigint().start()
     try:
         import model.data  # noqa: F401
         import model.evaluate  # noqa: F401
@@ -64,7 +49,7 @@ def _preload() -> None:
         import model.runtime  # noqa: F401
         import model.train  # noqa: F401
     finally:
-        _release_sigint(previous)
+        _report_held(held)
 
 
 class _App(typer.Typer):

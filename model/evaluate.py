@@ -396,17 +396,10 @@ def prior_quality(cfg: Config, run_dir: Path, device: torch.device, seed: int = 
 def _scenes(root: Path, sample_idx: np.ndarray) -> np.ndarray:
     """Scene name of every sample (samples.parquet's optional ``scene_name``; else the token's
     own index, i.e. every sample its own cluster)."""
-    import pyarrow.parquet as pq
+    from model.data.dataset import sample_columns
 
-    path = root / "samples.parquet"
-    if "scene_name" not in pq.read_schema(path).names:
-        return sample_idx.astype(str)
-    t = pq.read_table(path, columns=["sample_idx", "scene_name"])
-    idx = t["sample_idx"].to_numpy().astype(np.int64)  # a permutation of the rows (model.data.validate)
-    by_idx = np.empty(len(idx), dtype=object)
-    by_idx[idx] = t["scene_name"].to_numpy(zero_copy_only=False)
-    return by_idx[np.asarray(sample_idx, dtype=np.int64)].astype(str)
-
+    cols = sample_columns(root, sample_idx, ("scene_name",))
+    return cols.get("scene_name", sample_idx).astype(str)
 
 
 def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int | None = None,

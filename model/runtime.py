@@ -18,9 +18,7 @@ import platform
 import random
 import secrets
 import shutil
-import signal
 import sys
-import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from importlib import metadata
@@ -30,6 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
+
+from model._sigint import HeldSigint
 
 __all__ = [
     "DistInfo",
@@ -198,39 +198,20 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def _interrupted(e: BaseException) -> bool:
-    """A KeyboardInterrupt anywhere in ``e``'s chain of causes and contexts."""
-    seen: set[int] = set()
-    while e is not None and id(e) not in seen:
-        if isinstance(e, KeyboardInterrupt):
-            return True
-        seen.add(id(e))
-        e = e.__cause__ or e.__context__
-    return False
-
-
 @contextlib.contextmanager
 def sigint_deferred() -> Iterator[None]:
     """Hold a Ctrl-C (SIGINT) off until the block ends, then deliver it as usual.
 
     A KeyboardInterrupt raised inside ``torch.save``'s writer callback can abort the whole process
     in torch's C++ (a "Fatal Python error: Aborted", no clean-up at all), and anywhere else it
-    tears the write; a checkpoint takes milliseconds to a second, so the interrupt waits for it.
-    Only the main thread can hold signals this way; elsewhere the block runs unchanged."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    pending: list = []
-    previous = signal.signal(signal.SIGINT, lambda signum, frame: pending.append(frame))
+    tears the write; a checkpoint takes milliseconds to a second, so the interrupt waits for it
+    (:class:`model._sigint.HeldSigint`; the main thread only, elsewhere the block runs unchanged)."""
+    held = HeldSigint().start()
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
-        if pending:
-            if callable(previous):
-                previous(signal.SIGINT, pending[0])
-            elif previous == signal.SIG_DFL:
-                signal.raise_signal(signal.SIGINT)
+        held.stop()
+        held.deliver()
 
 
 def atomic_write(path: Path, write: Callable[[Any], None]) -> None:
@@ -253,10 +234,7 @@ def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
         os.replace(tmp, path)
         tmp = None
         _fsync_dir(path.parent)
-    except (OSError, RuntimeError) as e:
-        if _interrupted(e):  # Ctrl-C inside torch.save's writer surfaces as its RuntimeError
-            raise KeyboardInterrupt from None
-        # torch.save reports a failed write as RuntimeError
+    except (OSError, RuntimeError) as e:  # torch.save reports a failed write as RuntimeError
         if isinstance(e, OSError) or "write" in str(e).lower():
             raise write_error(path, e) from None
         raise

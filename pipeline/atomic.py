@@ -9,6 +9,7 @@ names the file that was being written, not its temp name.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import os
 import re
@@ -26,10 +27,14 @@ def tmp_path_for(path: Path) -> Path:
 
 
 def _naming(exc: OSError, path: Path) -> OSError:
-    """``exc`` as an OSError of the same errno that names ``path``."""
+    """``exc`` as an OSError of the same errno that names ``path``. Writers that lose the errno
+    get it back: pyarrow's "[errno 28]" in its text; numpy's short write ("N requested and M
+    written", errno None) is a full disk."""
     code = exc.errno
     if code is None and (m := _ERRNO_IN_TEXT.search(str(exc))):
         code = int(m.group(1))
+    if code is None and "requested and" in str(exc) and "written" in str(exc):
+        code = errno.ENOSPC
     if code is None:
         return OSError(None, str(exc), str(path))
     return OSError(code, exc.strerror or os.strerror(code), str(path))

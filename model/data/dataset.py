@@ -64,7 +64,21 @@ from model.data.schema import (
 from model.data.validate import validate_artifacts
 
 __all__ = ["ArtifactDataset", "ArtifactError", "ArtifactInvalid", "ArtifactSchemaError", "make_loader", "read_manifest",
-           "resolve_rules"]
+           "resolve_rules", "sample_columns"]
+
+
+def sample_columns(root: str | Path, sample_idx: np.ndarray, names: Sequence[str]) -> dict[str, np.ndarray]:
+    """Those of the columns ``names`` that ``root/samples.parquet`` has (optional ones, e.g.
+    ``scene_name``, ``state_nan_mask``), each [N] for the rows ``sample_idx`` in that order: one
+    read of just those columns; a column the file lacks is left out."""
+    path = Path(root) / SAMPLES_NAME
+    present = [n for n in names if n in pq.read_schema(path).names]
+    t = pq.read_table(path, columns=["sample_idx", *present])
+    idx = t["sample_idx"].to_numpy().astype(np.int64)
+    row_of = np.full(int(idx.max()) + 1, -1, dtype=np.int64)
+    row_of[idx] = np.arange(len(idx))
+    rows = row_of[np.asarray(sample_idx, dtype=np.int64)]
+    return {n: t[n].to_numpy(zero_copy_only=False)[rows] for n in present}
 
 
 def read_manifest(root: str | Path) -> dict[str, Any]:

@@ -8,7 +8,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from pipeline.cli import _sigint
+from pipeline import sigint as _sigint
 from pipeline.labelling.manifest import BuildError
 
 _err = Console(stderr=True)
@@ -78,9 +78,7 @@ def build(
             max_rule_failures=max_rule_failures,
         )
     except KeyboardInterrupt:
-        from pipeline.cli._sigint import STOPPED_EARLY
-
-        _err.print(STOPPED_EARLY, highlight=False, soft_wrap=True, markup=False)
+        _err.print(_sigint.STOPPED_EARLY, highlight=False, soft_wrap=True, markup=False)
         raise typer.Exit(code=130) from None
 
     try:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from pipeline.cli import _sigint
+from pipeline import sigint as _sigint
 
 # A Ctrl-C during the imports below: one line and exit 130, not a traceback. Released when the
 # module is imported (importing it, e.g. in a test or a notebook, leaves Ctrl-C as it was), held

@@ -21,7 +21,7 @@ kept.
 
 from __future__ import annotations
 
-from pipeline.cli import _sigint
+from pipeline import sigint as _sigint
 
 _sigint.hold()  # a Ctrl-C during the imports below: one line and exit 130, not a traceback
 try:

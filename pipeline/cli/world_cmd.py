@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from pipeline.cli import _sigint
+from pipeline import sigint as _sigint
 
 PRESET_HELP = "mini (the 10 v1.0-mini scenes, seconds), small (~100 trainval scenes), full (all 850 trainval scenes)."
 
@@ -38,9 +38,7 @@ def world(
         _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
         from pipeline.world.generate import WorldError, generate_world
     except KeyboardInterrupt:
-        from pipeline.cli._sigint import STOPPED_EARLY
-
-        typer.echo(STOPPED_EARLY, err=True)
+        typer.echo(_sigint.STOPPED_EARLY, err=True)
         raise typer.Exit(130) from None
     try:
         s = generate_world(

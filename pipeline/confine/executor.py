@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from pipeline import sigint
 from pipeline.confine import wire
 from pipeline.confine.lockdown import Limits, missing_layers
 
@@ -161,13 +162,19 @@ class RuleProcess:
     def alive(self) -> bool:
         return self.proc is not None and self.proc.poll() is None
 
-    def kill(self) -> None:
+    def signal_kill(self) -> None:
+        """SIGKILL the process group now, without waiting for it (:meth:`kill` reaps)."""
         if self.proc is None:
             return
         with contextlib.suppress(ProcessLookupError, PermissionError):
             os.killpg(self.proc.pid, signal.SIGKILL)
         with contextlib.suppress(Exception):
             self.proc.kill()
+
+    def kill(self) -> None:
+        if self.proc is None:
+            return
+        self.signal_kill()
         for f in (self.proc.stdin, self.proc.stdout):
             with contextlib.suppress(Exception):
                 f.close()
@@ -264,6 +271,7 @@ def _exchange(items: Sequence[tuple[RuleProcess, bytes, _Want]]) -> list[list[tu
         out[i].frames = frames[i]
         pending_w.pop(i, None)
         rp = items[i][0]
+        rp.signal_kill()  # stopped at its deadline, not after the others are reaped (below)
         if rp.proc is not None:
             for f in (rp.proc.stdin, rp.proc.stdout):
                 with contextlib.suppress(KeyError, ValueError, OSError):
@@ -415,8 +423,13 @@ class RuleExecutor:
         self.started = True
 
     def close(self) -> None:
-        for p in self.procs.values():
-            p.kill()
+        """Stop every rule process: all SIGKILLed first, then reaped. A Ctrl-C meanwhile waits
+        until they are (a second one in the middle would leave the rest running)."""
+        with sigint.held():
+            for p in self.procs.values():
+                p.signal_kill()
+            for p in self.procs.values():
+                p.kill()
         self.started = False
 
     def _map_frame(self, ctx) -> tuple[str, bytes]:

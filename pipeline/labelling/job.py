@@ -30,7 +30,6 @@ the build with one error naming it, and the manifest's timings separate that sta
 from __future__ import annotations
 
 import contextlib
-import errno
 import json
 import os
 import shutil
@@ -43,6 +42,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from pipeline import sigint
 from pipeline.labelling.anchors import (
     AnchorSet,
     closest_anchor,
@@ -60,6 +60,7 @@ from pipeline.labelling.manifest import (
     dataset_id,
     is_write_error,
     library_versions,
+    read_dataset_manifest,
     utc_now,
     write_failed,
 )
@@ -220,10 +221,11 @@ def close_rule_processes() -> None:
     """Stop this process's warm rule processes (every dataset's). A serial build calls it when it
     ends, so no rule process outlives the build in the caller's process; a Dask worker keeps its
     one rule set warm until the next build or its own exit (the processes die with it)."""
-    for state in _WORKER_STATE.values():
-        for executor in state["rules"].values():
-            executor.close()
-        state["rules"].clear()
+    with sigint.held():  # a second Ctrl-C in the middle must not leave some running
+        for state in _WORKER_STATE.values():
+            for executor in state["rules"].values():
+                executor.close()
+            state["rules"].clear()
 
 
 def _context_builder(state: dict):
@@ -281,13 +283,8 @@ def _write_parquet_atomic(table: pa.Table, path: Path) -> None:
 
 
 def _write_npy_atomic(arr: np.ndarray, path: Path) -> None:
-    with atomic_target(path) as tmp, open(tmp, "wb") as fh:
-        try:
-            np.save(fh, arr)
-        except OSError as exc:
-            if exc.errno is None and "requested and" in str(exc):  # numpy's short write: the disk is full
-                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(tmp)) from None
-            raise
+    with atomic_target(path) as tmp, open(tmp, "wb") as fh:  # a short write is a full disk (atomic)
+        np.save(fh, arr)
 
 
 def _write_marker(part: Path, rows: int, failures: list[Failure], extra: dict | None = None) -> None:
@@ -340,14 +337,13 @@ def _label_rules(state: dict, spec: ChunkSpec, anchors: np.ndarray) -> dict:
     n_fail = 0
     for rid, sha in spec.rules_todo:
         fails = [_failure(token, "context", exc, spec.split, rid) for token, exc in ctx_fails]
-        res = results[rid]
-        ok = res.ok if contexts else np.zeros(0, bool)
+        res = results[rid]  # (no contexts: empty arrays)
+        ok = res.ok
         for j in np.flatnonzero(~ok):
             etype, _, _ = split_error(res.errors[j] or "")
             fails.append(Failure(str(tokens_all[j]), "rule", etype, (res.errors[j] or "")[:500], spec.split, rid))
-        masks = res.masks[ok] if contexts else np.zeros((0, k), bool)
         part = label_part(Path(spec.base_dir), rid, sha, spec.split, spec.shard)
-        _write_parquet_atomic(labels_table(idx_all[ok], list(tokens_all[ok]), sha, masks, k), part)
+        _write_parquet_atomic(labels_table(idx_all[ok], list(tokens_all[ok]), sha, res.masks[ok], k), part)
         _write_marker(part, int(ok.sum()), fails)
         n_fail += len(fails)
     return {"label_failures": n_fail}
@@ -822,20 +818,8 @@ def _corrupt(out: Path, base_dir: Path, paths: tuple[Path, ...], exc: BaseExcept
 
 
 def _read_manifest(ds_dir: Path) -> dict:
-    path = ds_dir / "manifest.json"
-    try:
-        m = json.loads(path.read_text())
-        if not isinstance(m, dict) or not isinstance(m.get("counts"), dict) or not isinstance(m.get("anchors"), dict) \
-                or not isinstance(m.get("rules"), list):
-            raise ValueError("not a dataset manifest")
-        m["counts"]["samples"], m["counts"]["failures"], m["anchors"]["K"], m["anchors"]["epsilon"]  # noqa: B018
-        m["anchors"]["source"], [r["id"] for r in m["rules"]]  # noqa: B018
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise BuildError(
-            f"{path} is unreadable ({format_exception(exc)}); delete {ds_dir} and re-run the same "
-            f"command (it is re-assembled from {ds_dir.parent / 'cache'})"
-        ) from None
-    return m
+    return read_dataset_manifest(ds_dir, f"delete {ds_dir} and re-run the same command (it is re-assembled "
+                                         f"from {ds_dir.parent / 'cache'})")
 
 
 def _build_locked(cfg: BuildConfig, validated, raster: RasterConfig, t_start: float) -> BuildResult:

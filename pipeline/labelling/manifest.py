@@ -44,6 +44,27 @@ def write_failed(exc: OSError, out: Path) -> BuildError:
                       "reused, no dataset was published")
 
 
+def read_dataset_manifest(ds_dir: Path, fix: str) -> dict:
+    """The ``manifest.json`` of a published dataset directory, checked before anyone indexes into
+    it: readable UTF-8 JSON, an object, with the keys the tools read (``counts.samples``,
+    ``counts.failures``, ``anchors.K``/``epsilon``/``source``, ``rules[].id``). Anything else is one
+    BuildError naming the file, what is wrong, and ``fix`` (what to delete and re-run)."""
+    path = Path(ds_dir) / "manifest.json"
+    if not path.exists():
+        raise BuildError(f"{ds_dir} has no manifest.json: it is not a complete dataset; {fix}")
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(m, dict):
+            raise ValueError(f"a JSON {type(m).__name__}, not an object: not a dataset manifest")
+        counts, anchors, rules = m["counts"], m["anchors"], m["rules"]
+        counts["samples"], counts["failures"], anchors["epsilon"], anchors["source"]  # noqa: B018
+        int(anchors["K"]), [r["id"] for r in rules]  # noqa: B018
+    except (OSError, ValueError, KeyError, TypeError) as exc:  # ValueError: JSON, UTF-8, K
+        why = f"no {exc}" if isinstance(exc, KeyError) else (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise BuildError(f"{path} is unreadable ({type(exc).__name__}: {why}); {fix}") from None
+    return m
+
+
 def canonical_hash(obj) -> str:
     """sha256 of the canonical JSON (sorted keys, no whitespace) of ``obj``."""
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()

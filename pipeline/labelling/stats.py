@@ -2,27 +2,16 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
-from pipeline.labelling.manifest import BuildError
+from pipeline.labelling.manifest import BuildError, read_dataset_manifest
 from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION
 
 
 def _connect(ds_dir: Path):
     import duckdb
 
-    manifest_path = ds_dir / "manifest.json"
-    if not manifest_path.exists():
-        raise BuildError(f"{ds_dir} has no manifest.json: it is not a complete dataset (re-run `shift-label build`)")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise BuildError(f"{manifest_path} is unreadable ({exc}); delete {ds_dir} and re-run `shift-label build`"
-                         ) from None
-    if not isinstance(manifest, dict):
-        raise BuildError(f"{manifest_path} is not a dataset manifest (a JSON {type(manifest).__name__}, expected "
-                         f"an object); delete {ds_dir} and re-run `shift-label build`")
+    manifest = read_dataset_manifest(ds_dir, f"delete {ds_dir} and re-run `shift-label build`")
     if manifest.get("schema_version") != ARTIFACT_SCHEMA_VERSION:
         raise BuildError(
             f"{ds_dir} has artifact schema {manifest.get('schema_version')}, this tool reads "
@@ -59,11 +48,7 @@ def compute_stats(ds_dir: str | Path) -> dict[str, tuple[list[str], list[tuple]]
     """
     ds_dir = Path(ds_dir)
     con, manifest = _connect(ds_dir)
-    try:
-        k = int(manifest["anchors"]["K"])
-    except (KeyError, TypeError, ValueError):
-        raise BuildError(f"{Path(ds_dir) / 'manifest.json'} has no anchors.K; delete {ds_dir} and re-run "
-                         "`shift-label build`") from None
+    k = int(manifest["anchors"]["K"])  # checked by read_dataset_manifest
     out = {}
     out["compliance"] = _rows(
         con,

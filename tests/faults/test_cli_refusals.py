@@ -14,29 +14,10 @@ import time
 from pathlib import Path
 
 import pytest
-from typer.testing import CliRunner
 
 from model.cli import app
-from tests.fixtures.tiny_artifacts import write_tiny_artifacts
-from tests.model.train.helpers import TINY
-
-runner = CliRunner()
-SETS = [x for s in TINY for x in ("--set", s)]
-REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def art(tmp_path_factory) -> Path:
-    return write_tiny_artifacts(tmp_path_factory.mktemp("refusals") / "ds", n=30)
-
-
-def _one_line(res, code: int = 2, *needles: str) -> str:
-    assert res.exit_code == code, res.output
-    out = res.output.strip()
-    assert "Traceback" not in out and len(out.splitlines()) == 1, out
-    for n in needles:
-        assert n in out, out
-    return out
+from tests.faults.helpers import REPO, SETS, one_line, runner
+from tests.fixtures.signals import sigint_default
 
 
 def _cmd(cmd: str, art: Path, out: Path, *extra: str):
@@ -52,9 +33,9 @@ def test_a_finished_run_is_not_retrained_without_resume(art, tmp_path):
     best = out / "stage2" / "best.pt"
     before = {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()}
     for extra in ([], ["-m", "sngp"]):
-        msg = _one_line(_cmd("stage2", art, out, *extra), 2, str(out), "finished run", "--resume", "another --out")
+        msg = one_line(_cmd("stage2", art, out, *extra), 2, str(out), "finished run", "--resume", "another --out")
         assert "unfinished" not in msg
-    msg = _one_line(_cmd("run", art, out, "--no-evaluate"), 2, str(out), "finished run", "--resume")
+    msg = one_line(_cmd("run", art, out, "--no-evaluate"), 2, str(out), "finished run", "--resume")
     assert {p: p.stat().st_mtime_ns for p in out.rglob("*") if p.is_file()} == before  # nothing rewritten
     assert best.exists()
     assert _cmd("stage2", art, out, "--resume").exit_code == 0  # the fix it names works
@@ -65,14 +46,14 @@ def test_an_unfinished_run_is_not_trained_over_without_resume(art, tmp_path, cmd
     out = tmp_path / "run"
     (out / "stage2").mkdir(parents=True)
     (out / "run.json").write_text(json.dumps({"stage": 2}))
-    _one_line(_cmd(cmd, art, out), 2, str(out), "unfinished", "--resume", "another --out", "delete")
+    one_line(_cmd(cmd, art, out), 2, str(out), "unfinished", "--resume", "another --out", "delete")
     assert sorted(p.name for p in out.iterdir()) == ["run.json", "stage2"]
 
 
 def test_a_finished_prior_is_not_retrained_without_resume(art, tmp_path):
     out = tmp_path / "s1"
     assert _cmd("stage1", art, out).exit_code == 0
-    _one_line(_cmd("stage1", art, out), 2, str(out), "finished run", "--resume")
+    one_line(_cmd("stage1", art, out), 2, str(out), "finished run", "--resume")
 
 
 def test_an_empty_existing_out_is_fine(art, tmp_path):
@@ -95,7 +76,7 @@ def test_ctrl_c_early_in_shift_train(art, tmp_path):
                    "-q", "-m", "covernet", *SETS, "--set", "stage2.epochs=100000", "--set", "stage2.patience=100000"]
             procs.append((delay, time.monotonic(), subprocess.Popen(
                 cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))))  # also under nohup &
+                preexec_fn=sigint_default)))  # also under nohup &
         try:
             for delay, start, proc in procs:
                 time.sleep(max(0.0, start + delay - time.monotonic()))
@@ -124,7 +105,7 @@ def test_a_manifest_that_is_not_a_json_object(tmp_path, content):
     ds.mkdir()
     (ds / "manifest.json").write_bytes(content)
     out = tmp_path / "run"
-    _one_line(_cmd("run", ds, out), 2, str(ds / "manifest.json"), "shift-label build")
+    one_line(_cmd("run", ds, out), 2, str(ds / "manifest.json"), "shift-label build")
     assert not out.exists()
 
 
@@ -133,7 +114,7 @@ def test_a_manifest_that_is_not_a_json_object(tmp_path, content):
 @pytest.mark.parametrize("cmd", ["stage1", "stage2", "run"])
 def test_a_bogus_device(art, tmp_path, cmd):
     out = tmp_path / "run"
-    _one_line(_cmd(cmd, art, out, "--device", "bogus"), 2, "--device 'bogus'", "auto", "cpu", "cuda")
+    one_line(_cmd(cmd, art, out, "--device", "bogus"), 2, "--device 'bogus'", "auto", "cpu", "cuda")
     assert not out.exists()
 
 
@@ -141,5 +122,5 @@ def test_a_preset_file_that_is_not_utf8(art, tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_bytes(b"[stage1]\nepochs = 1 # \xff\xfe\n")
     out = tmp_path / "run"
-    _one_line(_cmd("run", art, out, "-p", str(bad)), 2, "bad.toml", "UTF-8")
+    one_line(_cmd("run", art, out, "-p", str(bad)), 2, "bad.toml", "UTF-8")
     assert not out.exists()

@@ -15,31 +15,14 @@ from pathlib import Path
 
 import pytest
 import torch
-from typer.testing import CliRunner
 
 from model.cli import app
 from model.config import load_config
 from model.train import StopTraining, run_full
+from tests.faults.helpers import REPO, SETS, one_line, runner
+from tests.fixtures.signals import sigint_default
 from tests.fixtures.tiny_artifacts import write_tiny_artifacts
 from tests.model.train.helpers import TINY
-
-runner = CliRunner()
-SETS = [x for s in TINY for x in ("--set", s)]
-REPO = Path(__file__).resolve().parents[2]
-
-
-@pytest.fixture(scope="module")
-def art(tmp_path_factory) -> Path:
-    return write_tiny_artifacts(tmp_path_factory.mktemp("faults") / "ds", n=30)
-
-
-def _one_line(res, code: int = 2, *needles: str) -> str:
-    assert res.exit_code == code, res.output
-    out = res.output.strip()
-    assert "Traceback" not in out and len(out.splitlines()) == 1, out
-    for n in needles:
-        assert n in out, out
-    return out
 
 
 def _stage2(art, out, *extra):
@@ -69,7 +52,7 @@ def test_corrupt_last_checkpoint_on_resume(art, tmp_path, damage):
     else:
         torch.save({"weights": 1}, last)
     res = _stage2(art, tmp_path / "run", "--resume")
-    out = _one_line(res, 2, str(last), "delete", "--resume")
+    out = one_line(res, 2, str(last), "delete", "--resume")
     assert ("corrupt or truncated" in out) if damage != "not_a_checkpoint" else ("not a checkpoint" in out)
     # the fix works: delete what it names, resume
     import shutil
@@ -82,9 +65,9 @@ def test_corrupt_best_checkpoint_of_a_finished_stage(art, tmp_path):
     assert _stage2(art, tmp_path / "run").exit_code == 0
     best = tmp_path / "run" / "stage2" / "best.pt"
     best.write_bytes(best.read_bytes()[:100])
-    _one_line(_stage2(art, tmp_path / "run", "--resume"), 2, str(best), "corrupt or truncated")
+    one_line(_stage2(art, tmp_path / "run", "--resume"), 2, str(best), "corrupt or truncated")
     (tmp_path / "run" / "stage2" / "done.json").write_text("{")
-    _one_line(_stage2(art, tmp_path / "run", "--resume"), 2, "done.json", "cannot be read")
+    one_line(_stage2(art, tmp_path / "run", "--resume"), 2, "done.json", "cannot be read")
 
 
 def test_corrupt_prior_on_resume(art, tmp_path):
@@ -92,7 +75,7 @@ def test_corrupt_prior_on_resume(art, tmp_path):
     assert runner.invoke(app, args).exit_code == 0
     pt = tmp_path / "run" / "stage1" / "prior" / "prior.pt"
     pt.write_bytes(pt.read_bytes()[:-50])
-    out = _one_line(runner.invoke(app, [*args, "--resume"]), 2, "prior.pt", "delete")
+    out = one_line(runner.invoke(app, [*args, "--resume"]), 2, "prior.pt", "delete")
     assert str(tmp_path / "run" / "stage1" / "prior") in out
 
 
@@ -103,7 +86,7 @@ def test_truncated_raster_shard_with_loader_workers(tmp_path):
     shard = root / "rasters" / "mini_train-00001.npy"
     shard.write_bytes(shard.read_bytes()[:-300])
     res = _stage2(root, tmp_path / "run", "--set", "data.num_workers=2")
-    _one_line(res, 2, str(shard), "truncated")
+    one_line(res, 2, str(shard), "truncated")
 
 
 # --- disk full / read-only during training, wrong-type --out ----------------------------------
@@ -132,7 +115,7 @@ def test_a_write_failing_mid_training_leaves_the_last_complete_checkpoint(art, t
     res = _stage2(art, run)
     want = {"enospc": "no space left on device", "erofs": "read-only file system",
             "torch_write_failed": "file write failed"}[fault]
-    _one_line(res, 2, "could not write", str(run / "stage2" / "last.pt"), want, "--resume")
+    one_line(res, 2, "could not write", str(run / "stage2" / "last.pt"), want, "--resume")
     _no_temps(run)
     assert not (run / "stage2" / "done.json").exists()
     ck = torch.load(run / "stage2" / "last.pt", weights_only=False)  # the previous epoch's, intact
@@ -145,8 +128,8 @@ def test_a_write_failing_mid_training_leaves_the_last_complete_checkpoint(art, t
 def test_out_is_a_file_or_below_one(art, tmp_path):
     f = tmp_path / "taken"
     f.write_text("x")
-    _one_line(_stage2(art, f), 2, str(f), "is not a folder")
-    _one_line(_stage2(art, f / "run"), 2, f"{f} is a file, not a folder")
+    one_line(_stage2(art, f), 2, str(f), "is not a folder")
+    one_line(_stage2(art, f / "run"), 2, f"{f} is a file, not a folder")
     assert f.read_text() == "x"
 
 
@@ -162,7 +145,7 @@ def test_out_on_a_read_only_file_system(art, tmp_path, monkeypatch):
         return real(*a, dir=dir, **kw)
 
     monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
-    _one_line(_stage2(art, ro), 2, f"--out {ro} is not writable (read-only file system)")
+    one_line(_stage2(art, ro), 2, f"--out {ro} is not writable (read-only file system)")
 
 
 def test_stale_temp_files_of_a_killed_write_are_removed(art, tmp_path):
@@ -191,7 +174,7 @@ def test_ctrl_c_says_what_was_kept_and_how_to_resume(art, tmp_path, monkeypatch)
 
     monkeypatch.setattr(train, "_broadcast", interrupting)
     run = tmp_path / "run"
-    out = _one_line(_stage2(art, run), 130, "interrupted:", f"kept {run / 'stage2' / 'last.pt'} with 2 of 3 epoch(s)",
+    out = one_line(_stage2(art, run), 130, "interrupted:", f"kept {run / 'stage2' / 'last.pt'} with 2 of 3 epoch(s)",
                     "--resume")
     assert "lost" in out
     monkeypatch.setattr(train, "_broadcast", real)
@@ -208,7 +191,7 @@ def test_ctrl_c_before_the_first_epoch(art, tmp_path, monkeypatch):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(train, "evaluate_task", interrupted)
-    _one_line(_stage2(art, tmp_path / "run"), 130, "interrupted:", "no epoch had finished", "--resume")
+    one_line(_stage2(art, tmp_path / "run"), 130, "interrupted:", "no epoch had finished", "--resume")
     _no_temps(tmp_path / "run")
 
 
@@ -220,7 +203,7 @@ def test_a_real_sigint_to_shift_train(art, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     # SIGINT at its default in the child, also where the suite runs with it ignored (nohup ... &)
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            preexec_fn=sigint_default)
     try:
         deadline = time.monotonic() + 120
         while not (run / "stage2" / "last.pt").exists():

@@ -99,8 +99,8 @@ def test_wrong_returns_and_errors_are_one_escaped_line(body, needle):
     assert "\x1b" not in res.errors[0] and len(res.errors[0]) <= wire.MAX_ERROR_CHARS + 50
 
 
-def test_a_hung_sample_times_out_and_the_rest_of_the_batch_still_runs():
-    body = """
+# Spins forever on a sample without agents (tiny_context(False)), labels every other sample.
+SPIN_WITHOUT_AGENTS = """
     import numpy as np
     def check(ctx):
         if len(ctx.agents) == 0:
@@ -108,9 +108,12 @@ def test_a_hung_sample_times_out_and_the_rest_of_the_batch_still_runs():
                 pass
         return np.ones(ctx.num_anchors, dtype=bool)
     """
+
+
+def test_a_hung_sample_times_out_and_the_rest_of_the_batch_still_runs():
     limits = ExecLimits(batch_base_s=1.0, per_sample_s=1.0, start_s=30.0, max_failures=3)
     # tiny_context(False) has no agents: that one hangs; the samples after it run on a restart.
-    with RuleExecutor([rule("hang", body)], limits) as ex:
+    with RuleExecutor([rule("hang", SPIN_WITHOUT_AGENTS)], limits) as ex:
         t0 = time.monotonic()
         res = ex.run([tiny_context(), tiny_context(False), tiny_context()])["hang"]
         took = time.monotonic() - t0
@@ -252,3 +255,51 @@ def test_a_correct_rule_kept_off_the_cpu_is_not_timed_out():
                 h.wait()
     # the contention was real: the rule queued for the CPU for more than one window in all
     assert waited > limits.per_sample_s, f"only {waited:.2f} s in the run queue: the test did not starve the rule"
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+def test_many_rules_past_their_deadline_are_all_stopped_at_it():
+    """24 rules spin on the same sample: each is stopped at its own deadline (at most twice the
+    window with the CPU-wait credit), not one after another as the others are reaped."""
+    limits = ExecLimits(batch_base_s=0.0, per_sample_s=1.0, start_s=120.0)
+    with RuleExecutor([rule(f"spin{i}", SPIN_WITHOUT_AGENTS) for i in range(24)], limits) as ex:
+        ex.run([tiny_context()])  # all started and warm
+        t0 = time.monotonic()
+        res = ex.run([tiny_context(False)])
+        took = time.monotonic() - t0
+    assert not any(r.ok.any() for r in res.values())
+    assert took < 2 * limits.per_sample_s + 0.6, f"the batch took {took:.2f} s; the deadlines were 2 s at most"
+
+
+def test_a_ctrl_c_while_the_rule_processes_are_stopped_stops_them_all(monkeypatch):
+    """A second Ctrl-C that lands while ``close()`` stops the processes is delivered after all of
+    them are stopped, as a KeyboardInterrupt, never leaving some running."""
+    from pipeline.confine import executor as ex_mod
+
+    ex = RuleExecutor([RuleSource(f"r{i}", GOOD_RULE.encode()) for i in range(3)], FAST)
+    ex.run([tiny_context()])
+    pids = [p.proc.pid for p in ex.procs.values()]
+    real = ex_mod.RuleProcess.signal_kill
+    sent = []
+
+    def ctrl_c_on_first(self):
+        if not sent:
+            sent.append(True)
+            signal.raise_signal(signal.SIGINT)  # as if the user pressed Ctrl-C right now
+        real(self)
+
+    monkeypatch.setattr(ex_mod.RuleProcess, "signal_kill", ctrl_c_on_first)
+    old = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            ex.close()
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert sent and not [p for p in pids if _alive(p)]
