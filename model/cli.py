@@ -31,6 +31,7 @@ from pathlib import Path  # noqa: E402
 import typer  # noqa: E402
 from rich.console import Console  # noqa: E402
 from rich.markup import escape  # noqa: E402
+from typer.core import TyperGroup  # noqa: E402
 
 from model.config import MODELS, Config, ConfigError, available_presets, load_config  # noqa: E402
 
@@ -52,6 +53,26 @@ def _preload() -> None:
         _report_held(held)
 
 
+class _OneLineUsageErrors(TyperGroup):
+    """Click's usage errors (a value of the wrong type, an unknown option, a missing one) as one
+    line naming where the options are listed, exit 2, like every other refusal. (The other CLIs
+    use ``pipeline.cli.oneline``; ``model`` does not import ``pipeline``.)"""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except typer.TyperException as e:  # typer vendors click; NoArgsIsHelpError printed help
+            if type(e).__name__ != "NoArgsIsHelpError":
+                ctx = getattr(e, "ctx", None)
+                hint = f" (`{ctx.command_path} --help` lists the options)" if ctx is not None else ""
+                message = e.format_message() if hasattr(e, "format_message") else str(e)
+                sys.stderr.write(f"error: {message}{hint}\n")
+            sys.exit(2)
+        sys.exit(rv if isinstance(rv, int) else 0)  # typer.Exit(code) comes back as its code
+
+
 class _App(typer.Typer):
     """The `shift-train` entry point: imports under the Ctrl-C hold, then runs the command."""
 
@@ -62,6 +83,7 @@ class _App(typer.Typer):
 
 app = _App(
     name="shift-train",
+    cls=_OneLineUsageErrors,
     help=(
         "Train and evaluate SHIFT (HetSNGP with traffic-rule priors) and its baselines on the "
         "artifacts of `shift-label build`. Stage 1 learns a rule prior (which anchors comply with "

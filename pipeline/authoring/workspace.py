@@ -17,6 +17,8 @@ repository checkout). Everything below it is a relative, documented path:
 from __future__ import annotations
 
 import os
+import shutil
+import signal
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -71,10 +73,34 @@ def ensure_world(dataroot: Path, version: str, *, is_default: bool) -> Path:
             f"no nuScenes tables at {dataroot / version}: pass --dataroot DIR (the folder that "
             f"holds {version}/ and maps/) and --version, or omit both to use the embedded world")
     cmd = [sys.executable, "-m", "pipeline.world", "--preset", "mini", "--out", str(dataroot), "--quiet"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        _, stderr = proc.communicate()
+    except KeyboardInterrupt:
+        _stop_world_child(proc, dataroot)
+        raise KeyboardInterrupt("the embedded trial world was not finished and nothing of it was "
+                                "kept: re-run the same command") from None
     if proc.returncode != 0 or not (dataroot / version).is_dir():
         raise WorldMissing(
             f"could not generate the embedded world at {dataroot} (`{' '.join(cmd)}` exited "
-            f"{proc.returncode}: {proc.stderr.strip()[-400:]}); generate it with "
+            f"{proc.returncode}: {stderr.strip()[-400:]}); generate it with "
             f"`shift-label world` or pass --dataroot")
     return dataroot
+
+
+def _stop_world_child(proc: subprocess.Popen, dataroot: Path) -> None:
+    """After a Ctrl-C: let the world generator remove its partial output (it had the same SIGINT,
+    or gets it now), kill it if it takes long, and remove whatever partial directory it left.
+    A second Ctrl-C meanwhile is delivered once this is done."""
+    from pipeline import sigint
+
+    with sigint.held():
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+        for partial in dataroot.parent.glob(f".{dataroot.name}.partial-{proc.pid}-*"):
+            shutil.rmtree(partial, ignore_errors=True)

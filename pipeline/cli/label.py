@@ -13,6 +13,7 @@ try:
     import typer
 
     from pipeline.cli import build_cmd, world_cmd
+    from pipeline.cli.oneline import OneLineErrors
 finally:
     _sigint.release()
 
@@ -30,6 +31,7 @@ class _App(typer.Typer):
 
 app = _App(
     name="shift-label",
+    cls=OneLineErrors,
     help=(
         "Build the data of SHIFT: generate the embedded nuScenes-format world (`world`), label every "
         "anchor of every prediction sample with the approved rules and write the training artifacts "

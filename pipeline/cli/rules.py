@@ -33,11 +33,28 @@ try:
 
     import typer
     from rich.console import Console
+
+    from pipeline.cli.oneline import OneLineErrors
 finally:
     _sigint.release()
 
-app = typer.Typer(
+
+class _App(typer.Typer):
+    """The `shift-rules` entry point: SIGINT held from the call until the command's body (each
+    command's ``_guarded`` wrapper releases it first thing), so typer never turns a Ctrl-C in
+    between into a silent 130."""
+
+    def __call__(self, *args, **kwargs):
+        _sigint.hold()
+        try:
+            return super().__call__(*args, **kwargs)
+        finally:
+            _sigint.restore()  # no command ran (--help, a usage error): as it was
+
+
+app = _App(
     name="shift-rules",
+    cls=OneLineErrors,
     help=(
         "Author traffic-rule checks with a local LLM and a human in the loop. `generate` drafts a "
         "rule function from a natural-language rule (RAG over the nuScenes map API + Ollama), "
@@ -102,6 +119,7 @@ def _guarded(kept: str) -> Callable[[F], F]:
         @functools.wraps(fn)
         def wrapped(*args, **kwargs) -> None:
             try:
+                _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
                 fn(*args, **kwargs)
             except KeyboardInterrupt as exc:
                 _interrupted(str(exc) or kept)
@@ -135,7 +153,7 @@ def generate(
     embedder: str = EmbedderOpt,
     embed_model: str = typer.Option("nomic-embed-text", "--embed-model", help="Ollama embedding model (with --embedder ollama/auto)."),
     temperature: float = typer.Option(0.2, "--temperature", min=0.0, max=2.0, help="Sampling temperature (low: conservative code)."),
-    seed: int = typer.Option(0, "--seed", help="Sampling seed sent to Ollama (repeatable drafts)."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Sampling seed sent to Ollama, >= 0 (repeatable drafts; a negative seed would make Ollama draw one at random)."),
     num_ctx: int = typer.Option(16384, "--num-ctx", min=2048, help="Context window requested from Ollama (the prompt with retrieved passages is ~6-10k tokens)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="Do not stream the LLM's reply."),
     workspace: Path | None = WorkspaceOpt,

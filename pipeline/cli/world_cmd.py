@@ -19,14 +19,14 @@ def world(
         "-o",
         help="Directory to write the dataroot into (created; must be empty unless --force).",
     ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the traffic simulation (maps are fixed)."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the traffic simulation (maps are fixed), >= 0."),
     force: bool = typer.Option(
         False,
         "--force",
         help="Replace a non-empty --out (atomically, after the new world is complete).",
     ),
     workers: int = typer.Option(
-        0, "--workers", help="Worker processes (0 = one per CPU). Output does not depend on it."
+        0, "--workers", min=0, help="Worker processes (0 = one per CPU). Output does not depend on it."
     ),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:

@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass, replace
 from functools import cache
 from pathlib import Path
 
+from pipeline import sigint
 from pipeline.progress import counting_progress
 from pipeline.world import GENERATOR_VERSION, SIDE_DIR
 from pipeline.world.cities import LOCATIONS, build_map
@@ -326,7 +327,8 @@ def generate_world(
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+        with sigint.held():  # a second Ctrl-C must not leave half of it behind
+            shutil.rmtree(tmp, ignore_errors=True)
         raise
     summary.out = str(out)
     return summary

@@ -1,5 +1,6 @@
-"""Ctrl-C a moment after `shift-label` starts (while it is still importing): exit 130 with one
-`interrupted:` line on stderr, never a KeyboardInterrupt traceback nor an empty stderr."""
+"""Ctrl-C a moment after `shift-label` or `shift-rules` starts (while it is still importing, or
+between the imports and the command's body): exit 130 with one `interrupted:` line on stderr,
+never a KeyboardInterrupt traceback nor an empty stderr (typer's silent 130)."""
 
 from __future__ import annotations
 
@@ -10,26 +11,28 @@ import time
 
 import pytest
 
+from tests.fixtures.signals import sigint_default
 
-def _ctrl_c_default() -> None:
-    """In the child: SIGINT back to its default, also where the suite itself was started with
-    SIGINT ignored (``nohup ... &``), which every child would inherit."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
-ENTRY = "import sys; from pipeline.cli.label import app; sys.exit(app())"  # what the console script runs
+# what the console scripts run
+ENTRY = {"label": "import sys; from pipeline.cli.label import app; sys.exit(app())",
+         "rules": "import sys; from pipeline.cli.rules import app; sys.exit(app())"}
 
 
-@pytest.mark.parametrize("command", ["world", "build"])
+@pytest.mark.parametrize("command", ["world", "build", "index"])
 def test_sigint_early_is_one_interrupted_line(tmp_path, command, mini_world):
     for i, delay in enumerate((0.1, 0.3, 0.6, 1.0, 1.5)):
         out = tmp_path / f"o{i}"
         args = (["world", "--preset", "mini", "--out", str(out), "--workers", "1", "--quiet"] if command == "world"
                 # a real build (seconds of work), so the signal never coincides with a quick refusal
                 else ["build", "--dataroot", str(mini_world), "--version", "v1.0-mini", "--out", str(out),
-                      "--workers", "0", "--limit", "8", "--anchors-k", "6", "--raster", "test", "--quiet"])
-        p = subprocess.Popen([sys.executable, "-c", ENTRY, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                             text=True, preexec_fn=_ctrl_c_default)
+                      "--workers", "0", "--limit", "8", "--anchors-k", "6", "--raster", "test", "--quiet"]
+                if command == "build"
+                # shift-rules: a retrieval index built from nothing (the map-API corpus, seconds)
+                else ["index", "--embedder", "hashing", "--workspace", str(out)])
+        out.mkdir(exist_ok=True) if command == "index" else None
+        entry = ENTRY["rules" if command == "index" else "label"]
+        p = subprocess.Popen([sys.executable, "-c", entry, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             text=True, preexec_fn=sigint_default)
         time.sleep(delay)
         p.send_signal(signal.SIGINT)
         _, err = p.communicate(timeout=120)
@@ -50,5 +53,5 @@ def test_importing_the_clis_leaves_ctrl_c_alone():
             "import pipeline.cli.label, pipeline.cli.rules, model.cli; "
             "after = signal.getsignal(signal.SIGINT); print(after is before, before, after)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                         preexec_fn=_ctrl_c_default)
+                         preexec_fn=sigint_default)
     assert out.stdout.startswith("True"), out.stdout + out.stderr

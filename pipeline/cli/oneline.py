@@ -1,0 +1,46 @@
+"""Click's own errors as one line, like every other refusal of the CLIs (pipeline/cli/README.md).
+
+A value of the wrong type (``--limit abc``), an unknown option or a missing argument is bad input:
+one line on stderr naming the problem and where the options are listed, exit 2, instead of
+click's usage box. Used as the group class of ``shift-label`` and ``shift-rules``
+(``typer.Typer(cls=OneLineErrors)``), so it holds for the console scripts and for ``CliRunner``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+from typer.core import TyperGroup
+
+EXIT_BAD_INPUT = 2
+EXIT_INTERRUPTED = 130
+
+
+def usage_line(e: typer.TyperException) -> str:
+    """``error: <click's message> (`<command> --help` lists the options)``."""
+    ctx = getattr(e, "ctx", None)
+    where = f" (`{ctx.command_path} --help` lists the options)" if ctx is not None else ""
+    message = e.format_message() if hasattr(e, "format_message") else str(e)
+    return f"error: {message}{where}"
+
+
+class OneLineErrors(TyperGroup):
+    """A Typer group whose usage errors are one line and exit 2; a prompt that got no answer
+    (Ctrl-C or end of input) is one ``interrupted:`` line and exit 130."""
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:  # the caller handles click's exceptions itself
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except typer.TyperException as e:  # typer vendors click: its exceptions derive from this
+            if type(e).__name__ == "NoArgsIsHelpError":  # typer has printed the help (as typer checks)
+                sys.exit(getattr(e, "exit_code", EXIT_BAD_INPUT))
+            sys.stderr.write(usage_line(e) + "\n")
+            sys.exit(EXIT_BAD_INPUT)
+        except typer.Abort:
+            sys.stderr.write("interrupted: stopped at a prompt (Ctrl-C or end of input); what was "
+                             "decided before it is kept\n")
+            sys.exit(EXIT_INTERRUPTED)
+        sys.exit(rv if isinstance(rv, int) else 0)  # typer.Exit(code) comes back as its code
