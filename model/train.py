@@ -57,6 +57,7 @@ from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler
 
 from model.api import Batch, ModelOutput
+from model.checkpoint import checkpoint_meta
 from model.config import Config, ConfigError, StageConfig, config_hash, dump_toml
 from model.runtime import (
     DistInfo,
@@ -511,6 +512,7 @@ def fit(ctx: Context, model: nn.Module, task: Task, stage: StageConfig, batch_si
         return result
 
     model.to(ctx.device)
+    meta = checkpoint_meta(ctx.cfg, anchors, task.name)  # the checkpoints describe themselves
     opt = torch.optim.SGD(unwrap(model).parameters(), lr=stage.lr, momentum=stage.momentum)
     unwrap(model).attach_optimizer(opt)
     loader, sampler = train_loader(ctx, train_ds, batch_size)
@@ -583,14 +585,15 @@ def fit(ctx: Context, model: nn.Module, task: Task, stage: StageConfig, batch_si
                 if value < best_value:  # NaN never improves
                     best_value, best_epoch, bad = value, epoch, 0
                     atomic_save({"model": unwrap(model).state_dict(), "sn": sn_state(model),
-                                 "epoch": epoch, "value": value}, run_dir / "best.pt")
+                                 "epoch": epoch, "value": value, "meta": meta}, run_dir / "best.pt")
                 else:
                     bad += 1
                 history.append(row)
                 atomic_save({"model": unwrap(model).state_dict(), "sn": sn_state(model),
                              "optimizer": opt.state_dict(),
                              "rng": capture_rng(), "epoch": epoch, "history": history,
-                             "best_value": best_value, "best_epoch": best_epoch, "bad": bad}, last)
+                             "best_value": best_value, "best_epoch": best_epoch, "bad": bad,
+                             "meta": meta}, last)
                 kept = epoch + 1
                 _write_history(run_dir, history)
                 if ctx.progress:

@@ -372,6 +372,23 @@ class ArtifactDataset(Dataset):
     def __getitem__(self, i: int) -> Batch:
         return self.__getitems__([i])
 
+    def batch(self, rows: Sequence[int] | np.ndarray) -> Batch:
+        """The :class:`model.api.Batch` of these rows (positions 0..len-1 of this dataset, not
+        ``sample_idx``; ``position_of`` maps one to the other)."""
+        return self.__getitems__(np.asarray(rows, dtype=np.int64).reshape(-1))
+
+    def position_of(self, sample_idx: Sequence[int] | np.ndarray) -> np.ndarray:
+        """Rows of this dataset holding these ``sample_idx``; a KeyError names any it lacks."""
+        want = np.asarray(sample_idx, dtype=np.int64).reshape(-1)
+        order = np.argsort(self.sample_idx, kind="stable")
+        pos = np.searchsorted(self.sample_idx[order], want)
+        pos = np.clip(pos, 0, max(len(order) - 1, 0))
+        found = len(order) > 0 and self.sample_idx[order][pos] == want
+        if not np.all(found):
+            missing = want[~np.asarray(found, dtype=bool)] if len(order) else want
+            raise KeyError(f"sample_idx {missing[:5].tolist()} not in the {self.role} role of {self.root}")
+        return order[pos]
+
     def __getstate__(self) -> dict[str, Any]:  # worker processes open their own memory maps
         state = self.__dict__.copy()
         state["_mmaps"] = {}
