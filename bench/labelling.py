@@ -117,7 +117,7 @@ def bench_rules(dataroot: str, n_samples: int, k: int, batch: int = 64) -> dict:
     validation) plus the rule processes' (unpacking, the rules)."""
     from pipeline.confine import RuleExecutor
     from pipeline.labelling.anchors import cover_exactly_k
-    from pipeline.labelling.job import load_devkit
+    from pipeline.labelling.devkit import load_devkit
     from pipeline.labelling.samples import collect_samples
     from pipeline.rulekit.context import ContextBuilder
     from pipeline.rulekit.loader import DEFAULT_RULES_DIR, load_rules
@@ -240,7 +240,7 @@ def main() -> None:
     ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "labelling.md"))
     args = ap.parse_args()
     if args.chunk_size <= 0:
-        from pipeline.labelling.job import DEFAULT_CHUNK_SIZE
+        from pipeline.labelling.plan import DEFAULT_CHUNK_SIZE
 
         args.chunk_size = DEFAULT_CHUNK_SIZE
     global VERSION

@@ -37,8 +37,8 @@ def _timed(render, toks) -> tuple[float, float]:
 def bench(dataroot: str, version: str, n_samples: int, reps: int, presets=PRESETS) -> dict:
     from nuscenes.eval.prediction.splits import get_prediction_challenge_split
 
+    from pipeline.labelling.devkit import load_devkit
     from pipeline.labelling.fast_raster import FastRasterizer
-    from pipeline.labelling.job import load_devkit
     from pipeline.labelling.raster import DevkitRasterizer, get_preset
 
     _, helper = load_devkit(dataroot, version)

@@ -293,16 +293,14 @@ def load_anchor_pkl(path: str | os.PathLike) -> AnchorSet:
 
 
 def save_anchors(anchor_set: AnchorSet, out_dir: str | os.PathLike) -> None:
-    """Write anchors.npy and anchors.json atomically into ``out_dir``."""
+    """Write anchors.npy and anchors.json atomically (:mod:`pipeline.atomic`) into ``out_dir``."""
+    from pipeline.atomic import atomic_target, atomic_write_bytes
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / "anchors.npy.tmp"
-    with open(tmp, "wb") as fh:
+    with atomic_target(out_dir / "anchors.npy") as tmp, open(tmp, "wb") as fh:
         np.save(fh, np.ascontiguousarray(anchor_set.anchors, dtype=np.float32))
-    os.replace(tmp, out_dir / "anchors.npy")
-    tmpj = out_dir / "anchors.json.tmp"
-    tmpj.write_text(json.dumps(anchor_set.meta(), indent=2))
-    os.replace(tmpj, out_dir / "anchors.json")
+    atomic_write_bytes(out_dir / "anchors.json", json.dumps(anchor_set.meta(), indent=2).encode())
 
 
 def read_anchors(out_dir: str | os.PathLike) -> AnchorSet:

@@ -7,6 +7,7 @@ import hashlib
 import json
 import platform
 import shutil
+import traceback
 from datetime import UTC, datetime
 from importlib import metadata
 from pathlib import Path
@@ -17,6 +18,11 @@ from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION
 
 class BuildError(RuntimeError):
     """A build input or state problem; the message names the problem and the fix."""
+
+
+def format_exception(exc: BaseException) -> str:
+    """``exc`` as the one line (type: message) that error messages quote."""
+    return "".join(traceback.format_exception_only(type(exc), exc)).strip()
 
 
 _NO_SPACE = (errno.ENOSPC, errno.EDQUOT)
