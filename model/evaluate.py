@@ -16,9 +16,13 @@ stage-2 model (`stage2/best.pt`), streams the test role through `model.metrics.M
 - per_sample.parquet: one row per test sample (:data:`PER_SAMPLE_DOC`), the input of the paired
   statistics of `model.stats` / `model.experiments`; its column means are the metrics;
 - reliability.png (after calibration) and reliability_raw.png (before, when calibrated):
-  accuracy vs confidence of the top-1 anchor (15 bins);
-- bev_<sample_idx>.png: raster, ground truth, top anchors of the prior (stage-1 rule
-  compliance, when the run has a prior) and of the posterior, uncertainty shading.
+  accuracy vs confidence of the top-1 anchor (15 equal-width bins), the title saying which;
+- bev_<reason>_<sample_idx>.png (``eval.n_qualitative`` of them): the raster dimmed, the ground
+  truth, the posterior's and the prior's top-5 with their probabilities / compliance scores, the
+  rule-violating anchors, a legend; samples chosen in turn by highest epistemic uncertainty, an
+  active rule (most posterior mass on violators), largest prior-to-posterior change and at
+  random (seeded), the reason in the name (``model.plots.choose_samples``). Choosing by the prior
+  change runs the prior over the test role too (runs with a prior and figures only).
 
 Cities: a model trained on one city (`data.train_city`) is evaluated on the *whole* test role,
 so that the epistemic/aleatoric AUROC can separate the other city (OOD) from its own; the main
@@ -409,7 +413,7 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
     OUT/per_sample.parquet (OUT = ``out_dir`` or RUN_DIR/eval). ``seed`` seeds every MC pass;
     ``batch_size`` overrides ``data.eval_batch_size``."""
     from model.data import ArtifactDataset
-    from model.plots import bev_figure, choose_samples, reliability_diagram
+    from model.plots import bev_figure, choose_samples, prior_change, reliability_diagram
 
     run_dir = Path(run_dir)
     cfg = load_run_config(run_dir)
@@ -447,8 +451,14 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
         raw_suite = MetricSuite(anchors)
     unc = UncertaintyStats()
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "eval"
-    picks = set(choose_samples(len(ds), n_q))
-    kept: list[tuple[int, dict[str, Any]]] = []
+    # figures: the prior's compliance scores on every test batch give the prior-to-posterior change
+    # that :func:`model.plots.choose_samples` ranks by (its own forked generator: the test pass's
+    # noise, hence every metric, is untouched); the samples are chosen after the pass
+    prior_model = None
+    if n_q > 0:
+        with seeded(seed + _PASS_PRIOR, dev):
+            prior_model = _prior_model(cfg, run_dir, anchors.shape[0], dev)
+    changes: list[np.ndarray] = []
     columns: dict[str, list[np.ndarray]] = {}
     first_batch = None
     pos = 0
@@ -483,13 +493,10 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
             ps["ood"] = ood_all.cpu().numpy()
             for key, v in ps.items():
                 columns.setdefault(key, []).append(v)
-            for j in sorted(i - pos for i in picks if pos <= i < pos + len(b)):
-                kept.append((pos + j, {
-                    "image": (batch.image[j].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8),
-                    "future": batch.future[j].numpy(), "probs": probs[j].float().cpu().numpy(),
-                    "epistemic": float(out.epistemic[j]), "aleatoric": float(out.aleatoric[j]),
-                    "sample_idx": int(batch.sample_idx[j]), "batch": Batch(
-                        **{k: v[j:j + 1] for k, v in batch.__dict__.items()})}))
+            if prior_model is not None:
+                with seeded(seed + _PASS_PRIOR, dev):
+                    q = seeded_output(prior_model, b, "multilabel", seed + _PASS_PRIOR).probs.float()
+                changes.append(prior_change(q.cpu().numpy(), probs.cpu().numpy()))
             pos += len(b)
     per_sample = {"sample_idx": ds.sample_idx.copy(), "scene": scenes, "city": cities,
                   "velocity": velocities(Path(cfg.data.artifacts), ds.sample_idx),
@@ -514,28 +521,64 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
         metrics["prior_quality"] = quality
     _write_parquet(out_dir / "per_sample.parquet", per_sample)
     metrics.update(measure_latency(model, first_batch, dev))
-    reliability_diagram(suite.ece.reliability(), out_dir / "reliability.png",
-                        title=f"{cfg.model.name} ({role})" + (f", T = {temperature:.2f}" if raw_suite else ""),
-                        ece=metrics["ECE"])
+    reliability_diagram(suite.ece.reliability(), out_dir / "reliability.png", title=f"{cfg.model.name} ({role})",
+                        ece=metrics["ECE"], temperature=temperature if raw_suite is not None else None)
     if raw_suite is not None:
         reliability_diagram(raw_suite.ece.reliability(), out_dir / "reliability_raw.png",
-                            title=f"{cfg.model.name} ({role}), uncalibrated", ece=metrics["ECE_raw"])
-    prior_model = _prior_model(cfg, run_dir, anchors.shape[0], dev) if kept else None
-    max_epi = max((k["epistemic"] for _, k in kept), default=None)
-    figures = []
-    for _, item in kept:
-        prior_probs = None
-        if prior_model is not None:
-            with torch.no_grad(), seeded(seed + _PASS_PRIOR, dev):
-                prior_probs = prior_model(item["batch"].to(dev), task="multilabel").probs[0].float().cpu().numpy()
-        path = out_dir / f"bev_{item['sample_idx']}.png"
-        bev_figure(item["image"], manifest.get("raster", {}), anchors.numpy(), item["future"],
-                   item["probs"], path, prior_probs=prior_probs, epistemic=item["epistemic"],
-                   aleatoric=item["aleatoric"], top=cfg.eval.top_anchors,
-                   title=f"{cfg.model.name} · sample {item['sample_idx']}", max_epistemic=max_epi)
-        figures.append(path.name)
+                            title=f"{cfg.model.name} ({role})", ece=metrics["ECE_raw"])
+    figures = _figures(cfg, model, prior_model, ds, manifest, per_sample, changes, rule_names, role=role,
+                       n=n_q, seed=seed, temperature=temperature if raw_suite is not None else None,
+                       device=dev, out_dir=out_dir, draw=bev_figure, choose=choose_samples)
     metrics["figures"] = figures
     metrics["role"] = role
     atomic_write_json(out_dir / "metrics.json", metrics)
     return metrics
 
+
+
+@torch.no_grad()
+def _figures(cfg: Config, model: nn.Module, prior_model: nn.Module | None, ds, manifest: dict[str, Any],
+             per_sample: dict[str, np.ndarray], changes: list[np.ndarray], rule_names: list[str], *,
+             role: str, n: int, seed: int, temperature: float | None, device: torch.device, out_dir: Path,
+             draw, choose) -> list[str]:
+    """The BEV figures of the ``n`` samples :func:`model.plots.choose_samples` picks from the
+    evaluation's per-sample values (epistemic, ``active/all``, ``viol_mass/all``, the
+    prior-to-posterior change); file ``bev_<reason>_<sample_idx>.png``. The chosen rows are
+    predicted again as one batch with the test pass's seed (seeded heads are batch-invariant,
+    the others draw no noise), so the figure shows the evaluation's probabilities."""
+    if n <= 0 or len(ds) == 0:
+        return []
+    epi = np.asarray(per_sample["epistemic"], dtype=np.float64)
+    picks = choose(n, n_total=len(ds), epistemic=epi, rule_active=per_sample.get("active/all"),
+                   rule_mass=per_sample.get("viol_mass/all"),
+                   prior_change=np.concatenate(changes) if changes else None, seed=seed)
+    if not picks:
+        return []
+    rows = [p.position for p in picks]
+    batch = ds.batch(rows)
+    b = batch.to(device)
+    with seeded(seed + _PASS_TEST, device):
+        out = seeded_output(model, b, "multiclass", seed + _PASS_TEST)
+    probs = (out.probs.float() if temperature is None
+             else torch.softmax(torch.log_softmax(out.logits.float(), -1) / temperature, -1)).cpu().numpy()
+    prior = None
+    if prior_model is not None:
+        with seeded(seed + _PASS_PRIOR, device):
+            prior = seeded_output(prior_model, b, "multilabel", seed + _PASS_PRIOR).probs.float().cpu().numpy()
+    spread = np.isfinite(epi).any() and np.nanmax(epi) > np.nanmin(epi)
+    anchors = ds.anchors.numpy()
+    names = []
+    for j, pick in enumerate(picks):
+        e = float(epi[pick.position])
+        quantile = float((np.sum(epi < e) + 0.5 * np.sum(epi == e)) / len(epi)) if spread else None
+        sample_idx = int(batch.sample_idx[j])
+        path = out_dir / f"bev_{pick.reason}_{sample_idx}.png"
+        image = (batch.image[j].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        draw(image, manifest.get("raster", {}), anchors, batch.future[j].numpy(), probs[j], path,
+             prior_probs=None if prior is None else prior[j],
+             rule_labels=batch.rule_labels[j].numpy() if rule_names else None, rule_names=rule_names,
+             epistemic=e, aleatoric=float(per_sample["aleatoric"][pick.position]), epistemic_quantile=quantile,
+             top=cfg.eval.top_anchors, reason=pick.detail,
+             title=f"{cfg.model.name} ({role}) · sample {sample_idx} · {per_sample['city'][pick.position]}")
+        names.append(path.name)
+    return names

@@ -562,14 +562,17 @@ def _stage1_job(cfg, prior_dir: Path) -> dict[str, float]:
     return _timed(prior_dir, t0, c0)
 
 
-def _stage2_job(cfg, run_dir: Path, prior_cache: Path, resume: bool, eval_seed: int) -> tuple[dict[str, Any], dict]:
+def _stage2_job(cfg, run_dir: Path, prior_cache: Path, resume: bool, eval_seed: int,
+                figures: bool) -> tuple[dict[str, Any], dict]:
+    """Train and evaluate one run; ``figures``: its BEV figures too (the first seed of a row only:
+    the others would repeat them, and choosing them costs a pass of the prior over the test role)."""
     from model.evaluate import evaluate_run
     from model.train import run_full
 
     t0, c0 = time.perf_counter(), time.process_time()
     run_full(cfg, run_dir, resume=resume, prior_cache=prior_cache)
     t1, c1 = time.perf_counter(), time.process_time()
-    metrics = evaluate_run(run_dir, seed=eval_seed)
+    metrics = evaluate_run(run_dir, seed=eval_seed, n_qualitative=None if figures else 0)
     return metrics, _timed(run_dir, t0, c0, eval_wall_s=time.perf_counter() - t1, eval_cpu_s=time.process_time() - c1)
 
 
@@ -706,7 +709,8 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
         cpu["stage1"] += tm["cpu_s"]
         log(f"[{name}] prior {key} ready ({tm['wall_s']:.1f}s, cpu {tm['cpu_s']:.1f}s)")
 
-    outs = _map(_stage2_job, [(j.cfg, j.run_dir, prior_cache, resume, eval_seed) for j in pending], jobs)
+    outs = _map(_stage2_job, [(j.cfg, j.run_dir, prior_cache, resume, eval_seed, j.seed == seeds[0])
+                              for j in pending], jobs)
     for j, (metrics, tm) in zip(pending, outs, strict=True):
         done[j.run_dir] = metrics
         cpu["stage2"] += tm["cpu_s"] - tm["eval_cpu_s"]
