@@ -46,6 +46,8 @@ def _preload() -> None:
         import model.data  # noqa: F401
         import model.evaluate  # noqa: F401
         import model.experiments  # noqa: F401
+        import model.export  # noqa: F401
+        import model.predictor  # noqa: F401
         import model.priors  # noqa: F401
         import model.runtime  # noqa: F401
         import model.train  # noqa: F401
@@ -57,6 +59,20 @@ class _OneLineUsageErrors(TyperGroup):
     """Click's usage errors (a value of the wrong type, an unknown option, a missing one) as one
     line naming where the options are listed, exit 2, like every other refusal. (The other CLIs
     use ``pipeline.cli.oneline``; ``model`` does not import ``pipeline``.)"""
+
+    def get_command(self, ctx, cmd_name):
+        cmd = super().get_command(ctx, cmd_name)
+        if cmd is not None:  # typer 0.29 shows `--quiet <bool>`, `--help <bool>` for flags
+            for param in [*cmd.params, cmd.get_help_option(ctx)]:
+                if getattr(param, "is_flag", False) and not param.metavar:
+                    param.metavar = ""
+        return cmd
+
+    def get_help_option(self, ctx):
+        option = super().get_help_option(ctx)
+        if option is not None and not option.metavar:
+            option.metavar = ""
+        return option
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         if not standalone_mode:
@@ -90,7 +106,7 @@ app = _App(
         "the rules), stage 2 the posterior on the ground-truth anchors regularised by that prior; "
         "`run` does both, `evaluate` scores a run on the test role, `experiment` reproduces the "
         "paper's tables over seeds. Models: " + ", ".join(MODELS) + ". Presets: cpu-small (default, "
-        "2 CPU cores), paper (ResNet-50, 480 px, GPU)."
+        "2 CPU cores), smoke (seconds: checks the loop runs, numbers mean nothing), paper (ResNet-50, 480 px, GPU)."
     ),
     no_args_is_help=True,
     add_completion=False,
@@ -101,7 +117,7 @@ err = Console(stderr=True)
 ArtifactsOpt = typer.Option(..., "--artifacts", "-a", help="Dataset dir written by `shift-label build` (holds manifest.json).")
 OutOpt = typer.Option(..., "--out", "-o", help="Run directory to create (or resume).")
 ModelOpt = typer.Option("shift", "--model", "-m", help=f"One of: {', '.join(MODELS)}.")
-PresetOpt = typer.Option("cpu-small", "--preset", "-p", help="Preset name or a .toml path.")
+PresetOpt = typer.Option("cpu-small", "--preset", "-p", help="Preset name (cpu-small, smoke, paper; `shift-train presets`) or a .toml path.")
 SetOpt = typer.Option(None, "--set", "-s", help="Override, repeatable: section.key=value (e.g. stage2.lr=0.01).")
 
 
@@ -145,6 +161,8 @@ SeedOpt = typer.Option(None, "--seed", help="Random seed (run.seed, >= 0).", cal
 DeviceOpt = typer.Option(None, "--device", help="auto | cpu | cuda[:N] (run.device).")
 ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run from its last checkpoint.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars.")
+PrintConfigOpt = typer.Option(False, "--print-config", help="Print the resolved config (preset + --set, as TOML) "
+                              "on stdout and exit without training.")
 
 
 def _fail(msg: str) -> None:
@@ -236,12 +254,15 @@ def stage1(
     artifacts: str = ArtifactsOpt, out: Path = OutOpt, model: str = ModelOpt, preset: str = PresetOpt,
     sets: list[str] = SetOpt, mode: str = typer.Option(None, "--mode", help="unified | chained (stage1.mode)."),
     seed: int = SeedOpt, device: str = DeviceOpt, resume: bool = ResumeOpt, quiet: bool = QuietOpt,
+    print_config: bool = PrintConfigOpt,
 ) -> None:
     """Stage 1: learn the rule prior (multi-label rule compliance of every anchor); writes the prior to OUT/prior/."""
     from model.train import run_stage1
 
     extra = [f"stage1.mode={mode}"] if mode else []
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
+    if print_config:
+        return _print_config(cfg)
     _refuse_existing_run(out, resume)
     path = run_stage1(cfg, out, resume=resume)
     err.print(f"prior written to {path}")
@@ -254,13 +275,15 @@ def stage2(
     prior: Path = typer.Option(None, "--prior", help="Prior directory from `shift-train stage1` (OUT/prior; models with rules)."),
     from_scratch: bool = typer.Option(False, "--from-scratch", help="Random init instead of the prior's weights."),
     sets: list[str] = SetOpt, seed: int = SeedOpt, device: str = DeviceOpt, resume: bool = ResumeOpt,
-    quiet: bool = QuietOpt,
+    quiet: bool = QuietOpt, print_config: bool = PrintConfigOpt,
 ) -> None:
     """Stage 2: train the posterior on the ground-truth anchors, regularised by --prior."""
     from model.train import run_stage2
 
     extra = ["stage2.init_from_prior=false"] if from_scratch else []
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
+    if print_config:
+        return _print_config(cfg)
     _refuse_existing_run(out, resume)
     res = run_stage2(cfg, out, prior, resume=resume)
     err.print(f"best epoch {res.best_epoch + 1}: val NLL {res.best_value:.4f}; run dir {out}")
@@ -273,6 +296,7 @@ def run(
     sets: list[str] = SetOpt, from_scratch: bool = typer.Option(False, "--from-scratch", help="Stage 2 from random init."),
     evaluate: bool = typer.Option(True, "--evaluate/--no-evaluate", help="Evaluate on the test role at the end."),
     seed: int = SeedOpt, device: str = DeviceOpt, resume: bool = ResumeOpt, quiet: bool = QuietOpt,
+    print_config: bool = PrintConfigOpt,
 ) -> None:
     """Stage 1 (if the model uses rules) + stage 2 (+ evaluation) into one run directory."""
     from model.evaluate import evaluate_run
@@ -280,6 +304,8 @@ def run(
 
     extra = ["stage2.init_from_prior=false"] if from_scratch else []
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
+    if print_config:
+        return _print_config(cfg)
     _refuse_existing_run(out, resume)
     res, _ = run_full(cfg, out, resume=resume)
     err.print(f"best epoch {res.best_epoch + 1}: val NLL {res.best_value:.4f}")
@@ -351,10 +377,79 @@ def experiment(
 
 
 @app.command()
+@_guard
+def export(
+    run_dir: Path = typer.Argument(..., help="A run directory of `shift-train run` / `stage2`."),
+    fmt: str = typer.Option("nuscenes", "--format", help="nuscenes: the devkit's prediction-challenge JSON "
+                            "(global frame, top-k modes with probabilities)."),
+    out: Path = typer.Option(None, "--out", "-o", help="File to write (default RUN_DIR/eval/nuscenes_<role>.json)."),
+    role: str = typer.Option("test", "--role", help="train | val | test."),
+    top_k: int = typer.Option(10, "--top-k", help="Modes per prediction, 1..25 (the devkit's limit); the "
+                              "devkit's OffRoadRate counts every mode.", callback=_at_least(1, "--top-k")),
+    artifacts: str = typer.Option(None, "--artifacts", "-a", help="Use another artifact dir (same anchors)."),
+    device: str = DeviceOpt,
+    eval_seed: int = typer.Option(0, "--seed", help="Seed of the Monte-Carlo passes (as `evaluate --seed`).",
+                                  callback=_at_least(0, "--seed")),
+    quiet: bool = QuietOpt,
+) -> None:
+    """Write a run's predictions for the nuScenes prediction challenge (the devkit's JSON); score them with
+    `shift-label devkit-eval --predictions FILE --dataroot DIR --version V`. Prints the file's path."""
+    from model.export import export_nuscenes
+
+    if fmt != "nuscenes":
+        raise ConfigError(f"--format {fmt!r}: the only format is nuscenes")
+    if role not in ("train", "val", "test"):
+        raise ConfigError(f"--role {role!r}: choose train, val or test")
+    path = out if out is not None else Path(run_dir) / "eval" / f"nuscenes_{role}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with _progress_bar(quiet, "export") as bar:
+        summary = export_nuscenes(run_dir, path, role=role, top_k=top_k, seed=eval_seed, artifacts=artifacts,
+                                  device=device, progress=bar)
+    t = summary["temperature"]
+    err.print(f"{summary['count']} predictions of the {role} role, top {top_k} modes, seed {eval_seed}, "
+              f"temperature {'none' if t is None else f'{t:.3f}'} ({summary['temperature_source']})",
+              highlight=False, markup=False)
+    sys.stdout.write(f"{path}\n")
+
+
+class _progress_bar:
+    """A rich progress bar on stderr (nothing with ``quiet``); the object is ``progress(done, total)``."""
+
+    def __init__(self, quiet: bool, what: str):
+        self.quiet, self.what, self._bar, self._task = quiet, what, None, None
+
+    def __enter__(self):
+        if not self.quiet:
+            from rich.progress import Progress
+
+            self._bar = Progress(console=err, transient=True)
+            self._bar.__enter__()
+        return self
+
+    def __call__(self, done: int, total: int) -> None:
+        if self._bar is None:
+            return
+        if self._task is None:
+            self._task = self._bar.add_task(self.what, total=total)
+        self._bar.update(self._task, completed=done)
+
+    def __exit__(self, *exc):
+        if self._bar is not None:
+            self._bar.__exit__(*exc)
+        return False
+
+
+@app.command()
 def presets() -> None:
     """List the available presets."""
     for p in available_presets():
         typer.echo(p)
+
+
+def _print_config(cfg: Config) -> None:
+    from model.config import dump_toml
+
+    sys.stdout.write(dump_toml(cfg))
 
 
 def _print_metrics(metrics: dict) -> None:

@@ -12,7 +12,7 @@ _sigint.hold()
 try:
     import typer
 
-    from pipeline.cli import build_cmd, world_cmd
+    from pipeline.cli import build_cmd, devkit_eval_cmd, world_cmd
     from pipeline.cli.oneline import OneLineErrors
 finally:
     _sigint.release()
@@ -35,7 +35,8 @@ app = _App(
     help=(
         "Build the data of SHIFT: generate the embedded nuScenes-format world (`world`), label every "
         "anchor of every prediction sample with the approved rules and write the training artifacts "
-        "(`build`), and query them (`stats`)."
+        "(`build`), query them (`stats`), and score a model's prediction-challenge JSON with the devkit's own "
+        "metrics (`devkit-eval`)."
     ),
     no_args_is_help=True,
     add_completion=False,
@@ -50,6 +51,7 @@ def _start() -> None:
 
 world_cmd.register(app)
 build_cmd.register(app)
+devkit_eval_cmd.register(app)
 
 if __name__ == "__main__":
     app()

@@ -1,4 +1,5 @@
-"""Click's own errors as one line, like every other refusal of the CLIs (pipeline/cli/README.md).
+"""Click's own errors as one line, like every other refusal of the CLIs (pipeline/cli/README.md);
+and ``--help`` without a ``<bool>`` after each flag.
 
 A value of the wrong type (``--limit abc``), an unknown option or a missing argument is bad input:
 one line on stderr naming the problem and where the options are listed, exit 2, instead of
@@ -25,9 +26,33 @@ def usage_line(e: typer.TyperException) -> str:
     return f"error: {message}{where}"
 
 
+def without_flag_metavars(command, ctx):
+    """typer 0.29 shows ``<bool>`` after every on/off flag in ``--help`` (``--quiet <bool>``, ``--help
+    <bool>``) though a flag takes no value: blank their metavar (the help option is made and cached
+    by ``get_help_option``)."""
+    if command is None:
+        return None
+    params = list(getattr(command, "params", ()))
+    if ctx is not None and (help_option := command.get_help_option(ctx)) is not None:
+        params.append(help_option)
+    for param in params:
+        if getattr(param, "is_flag", False) and not param.metavar:
+            param.metavar = ""
+    return command
+
+
 class OneLineErrors(TyperGroup):
     """A Typer group whose usage errors are one line and exit 2; a prompt that got no answer
     (Ctrl-C or end of input) is one ``interrupted:`` line and exit 130."""
+
+    def get_command(self, ctx, cmd_name):
+        return without_flag_metavars(super().get_command(ctx, cmd_name), ctx)
+
+    def get_help_option(self, ctx):
+        option = super().get_help_option(ctx)
+        if option is not None and not option.metavar:
+            option.metavar = ""
+        return option
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
         if not standalone_mode:  # the caller handles click's exceptions itself

@@ -55,3 +55,15 @@ def test_help_and_no_arguments_still_print_the_help(app):
     assert CliRunner().invoke(app, ["--help"]).exit_code == 0
     res = CliRunner().invoke(app, [])
     assert res.exit_code == 2 and "Usage:" in res.output
+
+
+@pytest.mark.parametrize(("app", "command"), [
+    (label_app, []), (label_app, ["world"]), (label_app, ["build"]), (label_app, ["devkit-eval"]),
+    (rules_app, []), (rules_app, ["generate"]), (rules_app, ["review"]),
+    (train_app, []), (train_app, ["run"]), (train_app, ["export"]), (train_app, ["experiment"]),
+])
+def test_help_shows_flags_without_a_value_placeholder(app, command):
+    """`--quiet <bool>` reads as if the flag took a value; flags are listed bare."""
+    res = CliRunner().invoke(app, [*command, "--help"])
+    assert res.exit_code == 0 and "--help" in res.output
+    assert "<bool>" not in res.output
