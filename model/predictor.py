@@ -109,11 +109,12 @@ class Predictor:
         meta: the checkpoint's own description (model/checkpoint.py), None for an older one.
     """
 
-    meta: dict | None = None
 
     def __init__(self, model: nn.Module, config: Config, anchors: torch.Tensor, rule_names: Sequence[str],
-                 temperature: float | None, temperature_source: str, device: torch.device, run_dir: Path):
+                 temperature: float | None, temperature_source: str, device: torch.device, run_dir: Path,
+                 manifest: dict | None = None, meta: dict | None = None):
         self.model, self.config, self.anchors = model, config, anchors
+        self._manifest, self.meta = dict(manifest or {}), meta
         self.rule_names = tuple(rule_names)
         self.temperature, self.temperature_source = temperature, temperature_source
         self.device, self.run_dir = device, run_dir
@@ -164,6 +165,37 @@ class Predictor:
             epistemic=out.epistemic.float().cpu(), aleatoric=out.aleatoric.float().cpu(),
             rule_names=self.rule_names if compliance is not None else (), top_k_compliance=compliance,
             rule_known=known, sample_idx=b.sample_idx.cpu(), temperature=self.temperature, seed=int(seed))
+
+    @property
+    def raster(self) -> dict:
+        """The raster config of the run's artifacts (``manifest.json`` ``raster``): what a new
+        input must be drawn with (``pipeline.predict_input.prediction_input(..., raster=)``)."""
+        return dict(self._manifest.get("raster", {}))
+
+    def predict_arrays(self, image: np.ndarray, state: np.ndarray, *, pose: np.ndarray | None = None,
+                       seed: int = 0, top_k: int = 5) -> Prediction:
+        """``predict`` for inputs that are not in a dataset, e.g. built with
+        ``pipeline.predict_input.prediction_input``: ``image`` uint8 [B, H, W, 3] rasters drawn with
+        :attr:`raster`, ``state`` float32 [B, 3] (velocity, acceleration, yaw rate; NaN as 0),
+        ``pose`` [B, 3] (x, y, yaw) for the global frame. No rule labels: no compliance."""
+        image = np.asarray(image)
+        if image.ndim != 4 or image.shape[-1] != 3 or image.dtype != np.uint8:
+            raise ValueError(f"image must be uint8 [B, H, W, 3], got {image.dtype} {list(image.shape)}")
+        size = self.raster.get("size_px")
+        if size and image.shape[1:3] != (size, size):
+            raise ValueError(f"image is {image.shape[1]}x{image.shape[2]} px; the run's rasters are {size}x{size} "
+                             f"(preset {self.raster.get('preset')!r}): draw it with Predictor.raster")
+        state = np.nan_to_num(np.asarray(state, dtype=np.float32))
+        if state.shape != (image.shape[0], 3):
+            raise ValueError(f"state must be [B, 3] = [{image.shape[0]}, 3], got {list(state.shape)}")
+        b = image.shape[0]
+        batch = Batch(image=torch.from_numpy(image).permute(0, 3, 1, 2).float().div_(255.0).contiguous(),
+                      state=torch.from_numpy(state), future=torch.zeros(b, self.anchors.shape[1], 2),
+                      gt_class=torch.zeros(b, dtype=torch.int64),
+                      rule_labels=torch.zeros(b, 0, self.num_anchors, dtype=torch.bool),
+                      sample_idx=torch.full((b,), -1, dtype=torch.int64),
+                      city_is_boston=torch.zeros(b, dtype=torch.bool))
+        return self.predict(batch, seed=seed, top_k=top_k, pose=None if pose is None else torch.as_tensor(pose))
 
     def predict_dataset(self, dataset, rows: Sequence[int] | np.ndarray, *, seed: int = 0,
                         top_k: int = 5) -> Prediction:
@@ -240,6 +272,4 @@ def load_predictor(run_dir: str | Path, *, device: str | None = None, artifacts:
         ctx = Context(cfg, dev, DistInfo(), None, False)
         t, source = fit_temperature(*validation_log_probs(ctx, model, cfg, eval_seed)), "fitted on val"
     rules = [r["id"] for r in manifest.get("rules", [])]
-    pred = Predictor(model, cfg, anchors, rules, t, source, dev, run_dir)
-    pred.meta = meta
-    return pred
+    return Predictor(model, cfg, anchors, rules, t, source, dev, run_dir, manifest=manifest, meta=meta)
