@@ -326,12 +326,16 @@ def evaluate_cmd(
                                   callback=_at_least(0, "--seed")),
     batch_size: int = typer.Option(None, "--batch-size", help="Evaluation batch size (data.eval_batch_size); "
                                    "the metrics do not depend on it.", callback=_at_least(1, "--batch-size")),
+    quiet: bool = QuietOpt,
+    as_json: bool = typer.Option(False, "--json", help="Print metrics.json on stdout instead of a table."),
 ) -> None:
     """Score a trained run: metrics.json, per_sample.parquet, reliability diagram and BEV figures in RUN_DIR/eval/."""
     from model.evaluate import evaluate_run
 
-    _print_metrics(evaluate_run(run_dir, role=role, n_qualitative=figures, device=device, artifacts=artifacts,
-                                seed=eval_seed, batch_size=batch_size))
+    with _progress_bar(quiet, "evaluate") as bar:
+        metrics = evaluate_run(run_dir, role=role, n_qualitative=figures, device=device, artifacts=artifacts,
+                               seed=eval_seed, batch_size=batch_size, progress=bar)
+    _print_metrics(metrics, as_json)
 
 
 @app.command()
@@ -452,7 +456,13 @@ def _print_config(cfg: Config) -> None:
     sys.stdout.write(dump_toml(cfg))
 
 
-def _print_metrics(metrics: dict) -> None:
+def _print_metrics(metrics: dict, as_json: bool = False) -> None:
+    """The metrics on stdout: a table of the scalar ones, or all of them as JSON (``--json``)."""
+    if as_json:
+        import json
+
+        sys.stdout.write(json.dumps(metrics, indent=2, sort_keys=True, default=str) + "\n")
+        return
     from rich.table import Table
 
     t = Table(title="evaluation")

@@ -46,6 +46,7 @@ import json
 import math
 import statistics
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -408,10 +409,12 @@ def _scenes(root: Path, sample_idx: np.ndarray) -> np.ndarray:
 
 def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int | None = None,
                  device: str | None = None, artifacts: str | None = None, seed: int = EVAL_SEED,
-                 batch_size: int | None = None, out_dir: Path | None = None) -> dict[str, Any]:
+                 batch_size: int | None = None, out_dir: Path | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Evaluate the selected model of `run_dir`; returns (and writes) OUT/metrics.json and
     OUT/per_sample.parquet (OUT = ``out_dir`` or RUN_DIR/eval). ``seed`` seeds every MC pass;
-    ``batch_size`` overrides ``data.eval_batch_size``."""
+    ``batch_size`` overrides ``data.eval_batch_size``; ``progress(done, total)`` is called after
+    each test batch."""
     from model.data import ArtifactDataset
     from model.plots import bev_figure, choose_samples, prior_change, reliability_diagram
 
@@ -498,6 +501,8 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
                     q = seeded_output(prior_model, b, "multilabel", seed + _PASS_PRIOR).probs.float()
                 changes.append(prior_change(q.cpu().numpy(), probs.cpu().numpy()))
             pos += len(b)
+            if progress is not None:
+                progress(pos, len(ds))
     per_sample = {"sample_idx": ds.sample_idx.copy(), "scene": scenes, "city": cities,
                   "velocity": velocities(Path(cfg.data.artifacts), ds.sample_idx),
                   **{k: np.concatenate(v) for k, v in columns.items()}}

@@ -44,8 +44,11 @@ def test_world_build_train_evaluate_export_score_predict(tmp_path):
 
         _sh("shift-train", "run", "-a", str(ds_dir), "-o", "run", "--preset", "smoke", "--no-evaluate", "--quiet",
             cwd=home)
-        _sh("shift-train", "evaluate", "run", cwd=home)
-        metrics = json.loads((home / "run" / "eval" / "metrics.json").read_text())
+        stats = json.loads(_sh("shift-label", "stats", "--artifacts", str(ds_dir), "--json", cwd=home))
+        assert {"compliance", "activity", "informativeness", "failures"} <= set(stats)
+
+        metrics = json.loads(_sh("shift-train", "evaluate", "run", "--json", cwd=home))  # stdout: JSON only
+        assert metrics == json.loads((home / "run" / "eval" / "metrics.json").read_text())
         assert metrics["n_samples"] > 0
 
         # files written for teammates: readable by group/others as the umask (022) allows

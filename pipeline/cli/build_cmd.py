@@ -36,6 +36,7 @@ def build(
     anchors_pkl: Path = typer.Option(None, "--anchors-pkl", help="Use an official CoverNet set (e.g. epsilon_4.pkl) instead of the set cover."),
     workers: int = typer.Option(None, "--workers", help="Dask LocalCluster workers (default: one per core); 0 runs in-process, serially."),
     scheduler: str = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler, e.g. tcp://host:8786 (paths must be shared)."),
+    scheduler_file: Path = typer.Option(None, "--scheduler-file", help="Or the JSON file an existing Dask scheduler wrote (`dask scheduler --scheduler-file F`; paths must be shared)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the mini val-scene draw and the set-cover subsample."),
     chunk_size: int = typer.Option(64, "--chunk-size", help="Samples per Dask task (and per raster shard / labels part)."),
     limit: int = typer.Option(None, "--limit", help="Only N prediction tokens of each split, evenly strided over its scenes (quick builds)."),
@@ -71,6 +72,7 @@ def build(
             standstill_anchor=standstill_anchor,
             workers=workers,
             scheduler=scheduler,
+            scheduler_file=str(scheduler_file) if scheduler_file else None,
             seed=seed,
             chunk_size=chunk_size,
             limit=limit,
@@ -106,6 +108,7 @@ def build(
 
 def stats(
     artifacts: Path = typer.Option(..., "--artifacts", help="A dataset directory written by `shift-label build` (OUT/ds-<hash>)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the tables as JSON ({table: {columns, rows}}) on stdout."),
 ) -> None:
     """Rule statistics with DuckDB: compliance per rule x split x city, activity, and informativeness
     (how often the ground-truth anchor violates each rule)."""
@@ -116,6 +119,12 @@ def stats(
         tables = compute_stats(artifacts)
     except BuildError as exc:
         _fail(str(exc))
+    if as_json:
+        import json
+
+        typer.echo(json.dumps({name: {"columns": list(cols), "rows": [list(r) for r in rows]}
+                               for name, (cols, rows) in tables.items()}, default=str))
+        return
     titles = {
         "compliance": "Compliant-anchor rate per rule x split x city",
         "activity": "Share of samples where the rule is active (rules out >= 1 anchor)",

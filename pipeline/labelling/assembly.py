@@ -122,7 +122,7 @@ def _assemble_into(tmp: Path, inp: AssemblyInputs) -> dict:
         "config": {
             "anchors_k": cfg.anchors_k, "anchors_pkl": cfg.anchors_pkl, "seed": cfg.seed,
             "chunk_size": cfg.chunk_size, "max_cover": cfg.max_cover, "standstill_anchor": cfg.standstill_anchor, "limit": cfg.limit, "workers": cfg.workers,
-            "scheduler": cfg.scheduler, "rules_dir": cfg.rules_dir, "base_cache": str(base_dir.relative_to(out)),
+            "scheduler": cfg.scheduler or (f"file:{cfg.scheduler_file}" if cfg.scheduler_file else None), "rules_dir": cfg.rules_dir, "base_cache": str(base_dir.relative_to(out)),
         },
     }
     atomic_write_json(tmp / "manifest.json", manifest)

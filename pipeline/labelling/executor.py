@@ -24,11 +24,13 @@ class ChunkExecutor(Protocol):
         """Warm the workers, call ``on_ready``, run ``task`` on every spec, ``on_done`` each result."""
 
 
-def make_executor(workers: int | None, scheduler: str | None, say: Callable[[str], None]) -> ChunkExecutor:
-    """``workers == 0`` without a scheduler: in-process; else Dask (``scheduler`` or a LocalCluster)."""
-    if workers == 0 and not scheduler:
+def make_executor(workers: int | None, scheduler: str | None, say: Callable[[str], None],
+                  scheduler_file: str | None = None) -> ChunkExecutor:
+    """``workers == 0`` without a scheduler: in-process; else Dask (``scheduler`` or
+    ``scheduler_file``, else a LocalCluster)."""
+    if workers == 0 and not scheduler and not scheduler_file:
         return SerialExecutor()
-    return DaskExecutor(workers=workers, scheduler=scheduler, say=say)
+    return DaskExecutor(workers=workers, scheduler=scheduler, say=say, scheduler_file=scheduler_file)
 
 
 class SerialExecutor:
@@ -48,9 +50,11 @@ class DaskExecutor:
     """Chunks as Dask tasks: on the external ``scheduler``, else on a LocalCluster of ``workers``
     processes (one per core when None) that lives for this run."""
 
-    def __init__(self, workers: int | None, scheduler: str | None, say: Callable[[str], None]):
+    def __init__(self, workers: int | None, scheduler: str | None, say: Callable[[str], None],
+                 scheduler_file: str | None = None):
         self.workers = workers
         self.scheduler = scheduler
+        self.scheduler_file = scheduler_file
         self.say = say
 
     def run(self, pending, locations, on_done, on_ready, task: ChunkTask = run_chunk) -> None:
@@ -59,11 +63,13 @@ class DaskExecutor:
         from distributed import Client, LocalCluster, as_completed
 
         cluster = None
-        if self.scheduler:
+        if self.scheduler or self.scheduler_file:
+            where = self.scheduler or f"--scheduler-file {self.scheduler_file}"
             try:
-                client = Client(self.scheduler, timeout="10s")
-            except (OSError, TimeoutError) as exc:
-                raise BuildError(f"cannot reach the Dask scheduler at {self.scheduler}: {exc}") from None
+                client = (Client(self.scheduler, timeout="10s") if self.scheduler
+                          else Client(scheduler_file=self.scheduler_file, timeout="10s"))
+            except (OSError, TimeoutError, ValueError) as exc:  # ValueError: not a scheduler file
+                raise BuildError(f"cannot reach the Dask scheduler at {where}: {type(exc).__name__}: {exc}") from None
         else:
             import dask
 
@@ -76,12 +82,14 @@ class DaskExecutor:
                     processes=True,
                     n_workers=n_workers,
                     threads_per_worker=1,
-                    dashboard_address="127.0.0.1:0",
+                    # without bokeh the dashboard's pages only say "Dask needs bokeh": no server, no link
+                    dashboard_address="127.0.0.1:0" if _has_bokeh() else None,
                     silence_logs=logging.ERROR,
                 )
             client = Client(cluster)
         try:
-            self.say(f"Dask dashboard: {client.dashboard_link}")
+            if self.scheduler or self.scheduler_file or _has_bokeh():
+                self.say(f"Dask dashboard: {client.dashboard_link}")
             warm_workers(client, pending[0], locations)
             on_ready()
             futures = [client.submit(task, spec, key=f"chunk-{spec.split}-{spec.shard}-{os.getpid()}", pure=False)
@@ -100,6 +108,13 @@ class DaskExecutor:
             client.close()
             if cluster is not None:
                 cluster.close()
+
+
+def _has_bokeh() -> bool:
+    """Whether the Dask dashboard can show anything (it needs bokeh, which is optional)."""
+    import importlib.util
+
+    return importlib.util.find_spec("bokeh") is not None
 
 
 def warm_workers(client, spec: ChunkSpec, locations: tuple[str, ...] = ()) -> None:

@@ -204,7 +204,8 @@ def _build_locked(cfg: BuildConfig, validated: ValidatedInputs, raster: RasterCo
                 task_times["t_cpu"] += res["t_cpu"]
 
             try:
-                executor = make_executor(cfg.workers, cfg.scheduler, say=lambda msg: _say(cfg, msg))
+                executor = make_executor(cfg.workers, cfg.scheduler, say=lambda msg: _say(cfg, msg),
+                                         scheduler_file=cfg.scheduler_file)
                 # run_chunk is looked up in this module at call time (tests patch job.run_chunk)
                 executor.run(pending, locations, on_done, on_ready, task=run_chunk)
             except BuildError:

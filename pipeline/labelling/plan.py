@@ -36,7 +36,8 @@ class BuildConfig:
     anchors_k: int = 415
     anchors_pkl: str | None = None
     workers: int | None = None  # None: one per core; 0: in-process, serial
-    scheduler: str | None = None
+    scheduler: str | None = None  # address of an external Dask scheduler
+    scheduler_file: str | None = None  # or the JSON file it wrote (`dask scheduler --scheduler-file`)
     seed: int = 0
     chunk_size: int = DEFAULT_CHUNK_SIZE
     max_cover: int = 8000
@@ -90,6 +91,11 @@ def check_numbers(cfg: BuildConfig) -> None:
         bad.append(f"max_cover {cfg.max_cover} (must be >= 1)")
     if not 0.0 <= cfg.max_rule_failures <= 1.0:
         bad.append(f"--max-rule-failures {cfg.max_rule_failures} (a fraction in [0, 1])")
+    if cfg.scheduler and cfg.scheduler_file:
+        bad.append("--scheduler and --scheduler-file together (pass one of them)")
+    if cfg.scheduler_file and not Path(cfg.scheduler_file).is_file():
+        bad.append(f"--scheduler-file {cfg.scheduler_file} (no such file: the JSON that "
+                   "`dask scheduler --scheduler-file` writes)")
     if bad:
         raise BuildError("invalid setting(s): " + "; ".join(bad))
 

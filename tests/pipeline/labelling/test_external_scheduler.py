@@ -33,3 +33,28 @@ def test_external_scheduler_labels_like_the_serial_build(mini_world, tmp_path):
     assert external.dataset_dir.name == serial.dataset_dir.name
     assert _labels(external.dataset_dir) == _labels(serial.dataset_dir)
     assert worker_layers and all("seccomp" in la and any(x.startswith("landlock") for x in la) for la in worker_layers)
+
+
+def test_scheduler_file_labels_like_the_serial_build(mini_world, tmp_path):
+    """`--scheduler-file F` (the JSON `dask scheduler --scheduler-file F` writes) reaches the same
+    cluster as its address; both together, or a missing file, are one refusal before anything runs."""
+    import pytest
+    from dask.distributed import Client, LocalCluster
+
+    from pipeline.labelling.manifest import BuildError
+
+    common = dict(dataroot=str(mini_world), version="v1.0-mini", raster="test", limit=8, anchors_k=4,
+                  chunk_size=8, quiet=True)
+    serial = build(BuildConfig(out=str(tmp_path / "serial"), workers=0, **common))
+    sched_file = tmp_path / "scheduler.json"
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True, dashboard_address=None) as cluster, \
+            Client(cluster) as client:
+        client.write_scheduler_file(str(sched_file))
+        external = build(BuildConfig(out=str(tmp_path / "external"), scheduler_file=str(sched_file), **common))
+        with pytest.raises(BuildError, match="together"):
+            build(BuildConfig(out=str(tmp_path / "both"), scheduler=cluster.scheduler_address,
+                              scheduler_file=str(sched_file), **common))
+    assert _labels(external.dataset_dir) == _labels(serial.dataset_dir)
+    with pytest.raises(BuildError, match="no such file"):
+        build(BuildConfig(out=str(tmp_path / "missing"), scheduler_file=str(tmp_path / "nope.json"), **common))
+    assert not (tmp_path / "both").exists() or not any((tmp_path / "both").glob("ds-*"))
