@@ -52,7 +52,7 @@ import torch
 from model.metrics import ECE
 
 __all__ = ["MOTION_STRATA", "STANDSTILL_SPEED", "breakdown_lines", "breakdown_summary", "calibration_breakdown",
-           "velocities"]
+           "motion_state", "velocities"]
 
 #: Speed below which a sample counts as standstill (m/s): pipeline.rulekit.api.STATIONARY_SPEED.
 STANDSTILL_SPEED = 0.5
@@ -72,6 +72,14 @@ def velocities(root: Path, sample_idx: np.ndarray) -> np.ndarray:
     if "state_nan_mask" in cols:
         v = np.where(cols["state_nan_mask"].astype(np.int64) & NAN_VELOCITY_BIT, np.nan, v).astype(np.float32)
     return v
+
+
+def motion_state(velocity: np.ndarray) -> np.ndarray:
+    """[N] str: ``standstill`` / ``moving`` / ``unknown`` of each speed (the strata above)."""
+    out = np.full(np.shape(velocity), "unknown", dtype=object)
+    for name, rows in _motion(velocity).items():
+        out[rows] = name
+    return out.astype(str)
 
 
 def _motion(velocity: np.ndarray) -> dict[str, np.ndarray]:
@@ -121,7 +129,8 @@ def calibration_breakdown(cols: dict[str, np.ndarray], n_bins: int = N_BINS,
     ``correct``, ``city``, ``velocity``, all [N]) over all N rows. Returns
     ``{"raw": P, "calibrated": P, "partitions": {...}, ...}`` with ``P = {"strata": {name: {n, ECE,
     confidence, accuracy, gap, weighted_ece, ece_attribution}}, "bins": [...]}``; ``calibrated``
-    uses ``conf`` (after the temperature; equal to ``raw`` without one)."""
+    uses ``conf`` (after the temperature; equal to ``raw`` without one); ``motion_calibrated``
+    (when ``cols`` has ``conf_motionT``) the per-motion-state temperatures'."""
     cities = np.asarray(cols["city"]).astype(str)
     masks = {"all": np.ones(len(cities), dtype=bool), **_motion(cols["velocity"])}
     city_names = sorted(set(cities.tolist()))
@@ -135,7 +144,10 @@ def calibration_breakdown(cols: dict[str, np.ndarray], n_bins: int = N_BINS,
     }
     if temperature is not None:
         out["posthoc_temperature"] = float(temperature)
-    for name, key in (("raw", "conf_raw"), ("calibrated", "conf")):
+    views = [("raw", "conf_raw"), ("calibrated", "conf")]
+    if "conf_motionT" in cols:  # one temperature per motion state (model.calibration)
+        views.append(("motion_calibrated", "conf_motionT"))
+    for name, key in views:
         conf = np.asarray(cols[key])
         eces = {s: _ece_of(conf[m], correct[m], n_bins) for s, m in masks.items()}
         sign = np.sign(eces["all"].acc_sum - eces["all"].conf_sum)
@@ -163,12 +175,13 @@ def _plain(x: float) -> str:
 def _summary(runs: list[dict[str, Any]], stratum: str) -> dict[str, float] | None:
     """Means over the seeds' breakdowns ``runs`` of one stratum's n, ECE, gap and attribution,
     raw and after T (``_T``); None when no seed has samples in it."""
-    got = [(r["raw"]["strata"].get(stratum), r["calibrated"]["strata"].get(stratum)) for r in runs]
-    got = [(a, b) for a, b in got if a is not None and b is not None and a["n"] > 0]
+    views = ["raw", "calibrated"] + (["motion_calibrated"] if all("motion_calibrated" in r for r in runs) else [])
+    got = [tuple(r[v]["strata"].get(stratum) for v in views) for r in runs]
+    got = [g for g in got if all(x is not None for x in g) and g[0]["n"] > 0]
     if not got:
         return None
-    out = {"n": _mean([a["n"] for a, _ in got]), "seeds": len(got)}
-    for i, suffix in enumerate(("_raw", "_T")):
+    out = {"n": _mean([g[0]["n"] for g in got]), "seeds": len(got)}
+    for i, suffix in enumerate(("_raw", "_T", "_Tm")[:len(views)]):
         for key in ("ECE", "gap", "ece_attribution"):
             out[key + suffix] = _mean([p[i][key] for p in got])
     return out
@@ -179,8 +192,9 @@ def _cell(s: dict[str, float] | None) -> str:
     if s is None:
         return "–"
     n = f"{s['n']:.0f}" if float(s["n"]).is_integer() else f"{s['n']:.1f}"
-    return (f"{_plain(s['ECE_raw'])} / {_plain(s['ECE_T'])} ({_signed(s['gap_raw'])} / {_signed(s['gap_T'])}), "
-            f"n={n}")
+    keys = ["_raw", "_T"] + (["_Tm"] if "ECE_Tm" in s else [])
+    return (" / ".join(_plain(s["ECE" + k]) for k in keys) + " ("
+            + " / ".join(_signed(s["gap" + k]) for k in keys) + f"), n={n}")
 
 
 def _strata(runs_all: list[dict[str, Any]]) -> list[str]:
@@ -213,13 +227,15 @@ def breakdown_lines(rows: Sequence[Any], results: dict[str, list[dict[str, Any]]
         return ["", "**Calibration breakdown**: not available (the runs' evaluations predate it; "
                 "re-evaluate them to add it)."]
     runs_all = [c for v in have.values() for c in v]
+    motion = all("motion_calibrated" in c for c in runs_all)
     strata = _strata(runs_all)
     bins = runs_all[0]["n_bins"]
     speed = runs_all[0]["standstill_speed"]
     grouped = any(r.group for r in rows)
     lines = ["", f"**Calibration breakdown** (top-1 ECE, {bins} equal-width bins (m/M, (m+1)/M] as in Guo et al. "
-             "2017, on each stratum's test samples alone; mean over seeds): ECE raw / ECE (T) "
-             "(mean confidence − accuracy, raw / (T): > 0 over-confident), n samples. "
+             "2017, on each stratum's test samples alone; mean over seeds): ECE raw / ECE (T)"
+             + (" / ECE (T per motion state)" if motion else "") + " (mean confidence − accuracy, raw / (T)"
+             + (" / (T per motion state)" if motion else "") + ": > 0 over-confident), n samples. "
              f"Standstill: |velocity| < {speed:g} m/s (the rules' stopped-agent threshold); moving: ≥ {speed:g}"
              + ("; unknown: no velocity (first annotation of a track)" if "unknown" in strata else "")
              + ". Per-bin tables and each stratum's share of the ECE: `results.json` (`calibration`).", ""]

@@ -55,7 +55,7 @@ import torch
 from torch import nn
 
 from model.api import Batch, ModelOutput
-from model.calibration_breakdown import calibration_breakdown, velocities
+from model.calibration_breakdown import calibration_breakdown, motion_state, velocities
 from model.config import Config, config_from_dict
 from model.metrics import MetricSuite, UncertaintyStats, sort_modes
 from model.runtime import DistInfo, atomic_write, atomic_write_json, resolve_device
@@ -93,6 +93,9 @@ PER_SAMPLE_DOC = {
     "NLL_raw": "the same before the temperature",
     "RNK": "1-based rank of the ground-truth anchor",
     "conf": "top-1 probability after the temperature (float32)", "conf_raw": "before it",
+    "NLL_motionT": "NLL after one temperature per motion state (standstill / moving / unknown speed), "
+                   "each fitted on its validation samples (eval.calibrate = temperature only)",
+    "conf_motionT": "top-1 probability after that per-motion-state temperature",
     "correct": "1 iff top1 == gt_class",
     "epistemic": "head's epistemic uncertainty (GP variance; 0 for CoverNet)",
     "aleatoric": "head's aleatoric uncertainty (expected entropy)",
@@ -207,11 +210,18 @@ def _prior_model(cfg: Config, run_dir: Path, num_anchors: int, device: torch.dev
     return model.to(device).eval()
 
 
-@torch.no_grad()
 def validation_log_probs(ctx: Context, model: nn.Module, cfg: Config,
                          seed: int = EVAL_SEED) -> tuple[torch.Tensor, torch.Tensor]:
     """``(log p [N, K], gt_class [N])`` of the model's predictive distribution on the validation
     role (the training city, as in training), for post-hoc calibration; seeded by ``seed``."""
+    lp, y, _ = validation_pass(ctx, model, cfg, seed)
+    return lp, y
+
+
+@torch.no_grad()
+def validation_pass(ctx: Context, model: nn.Module, cfg: Config,
+                    seed: int = EVAL_SEED) -> tuple[torch.Tensor, torch.Tensor, np.ndarray]:
+    """:func:`validation_log_probs` and the validation samples' ``sample_idx`` [N]."""
     from model.data import ArtifactDataset
 
     ds = ArtifactDataset(cfg.data.artifacts, "val", city=cfg.data.train_city or None, fraction=1.0,
@@ -226,7 +236,7 @@ def validation_log_probs(ctx: Context, model: nn.Module, cfg: Config,
             out = seeded_output(model, b, "multiclass", seed + _PASS_VAL)
             lps.append(torch.log_softmax(out.logits.float(), -1).cpu())
             ys.append(b.gt_class.cpu())
-    return torch.cat(lps), torch.cat(ys)
+    return torch.cat(lps), torch.cat(ys), ds.sample_idx.copy()
 
 
 # ----------------------------------------------------------------------------- per-sample metrics
@@ -447,10 +457,15 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
     suite = MetricSuite(anchors, rule_names=rule_names)
     temperature = 1.0
     raw_suite = None
+    motion_t: dict[str, float] | None = None  # one temperature per motion state (model.calibration)
     if cfg.eval.calibrate == "temperature":
-        from model.calibration import fit_temperature
+        from model.calibration import fit_group_temperatures, fit_temperature
 
-        temperature = fit_temperature(*validation_log_probs(ctx, model, cfg, seed))
+        lp_val, y_val, idx_val = validation_pass(ctx, model, cfg, seed)
+        temperature = fit_temperature(lp_val, y_val)
+        root = Path(cfg.data.artifacts)
+        motion_t = fit_group_temperatures(lp_val, y_val, motion_state(velocities(root, idx_val)))
+        test_motion = motion_state(velocities(root, ds.sample_idx))
         raw_suite = MetricSuite(anchors)
     unc = UncertaintyStats()
     out_dir = Path(out_dir) if out_dir is not None else run_dir / "eval"
@@ -490,6 +505,12 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
                 ps["NLL_raw"], ps["conf_raw"] = ps["NLL"], ps["conf"]
             else:
                 ps["NLL_raw"], ps["conf_raw"] = (t.cpu().numpy() for t in _nll_conf(raw_probs, b.gt_class.long()))
+            if motion_t is not None:
+                from model.calibration import apply_group_temperatures
+
+                pm = apply_group_temperatures(torch.log_softmax(out.logits.float(), -1),
+                                              test_motion[pos:pos + len(b)], motion_t)
+                ps["NLL_motionT"], ps["conf_motionT"] = (t.cpu().numpy() for t in _nll_conf(pm, b.gt_class.long()))
             ps["epistemic"], ps["aleatoric"] = epi.cpu().numpy(), ale.cpu().numpy()
             if "mutual_information" in out.details:
                 ps["mutual_information"] = out.details["mutual_information"].float().cpu().numpy()
@@ -514,6 +535,13 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
     if raw_suite is not None:
         raw = raw_suite.compute()
         metrics["NLL_raw"], metrics["ECE_raw"] = raw["NLL"], raw["ECE"]
+    if motion_t is not None:
+        from model.stats import ece as ece_of_columns
+
+        sub = {k: per_sample[k][in_subset] for k in ("conf_motionT", "correct", "NLL_motionT")}
+        metrics["motion_temperatures"] = motion_t
+        metrics["NLL_motionT"] = float(sub["NLL_motionT"].mean())
+        metrics["ECE_motionT"] = ece_of_columns(sub, "conf_motionT")
     metrics["n_samples"] = int(in_subset.sum())
     metrics["n_evaluated"] = pos
     metrics["eval_seed"] = seed

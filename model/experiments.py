@@ -56,10 +56,12 @@ __all__ = ["EXPERIMENTS", "PROTOCOLS", "Row", "Protocol", "format_table", "paire
 
 TABLE_METRICS = (("minADE_1", "minADE₁"), ("minADE_5", "minADE₅"), ("minFDE_1", "minFDE₁"),
                  ("NLL_raw", "NLL raw"), ("NLL", "NLL (T)"), ("ECE_raw", "ECE raw"), ("ECE", "ECE (T)"),
-                 ("RNK", "RNK"), ("viol_top1/all", "RuleViol₁"))
-#: Paired differences vs the reference: (metric, column name, statistic of model.stats).
+                 ("ECE_motionT", "ECE (T/motion)"), ("RNK", "RNK"), ("viol_top1/all", "RuleViol₁"))
+#: Paired differences vs the reference: (metric, column name, statistic of model.stats: "mean" of
+#: the metric's per-sample column, or "ece:<confidence column>").
 DIFF_METRICS = (("minADE_1", "minADE₁", "mean"), ("minADE_5", "minADE₅", "mean"), ("minFDE_1", "minFDE₁", "mean"),
-                ("NLL", "NLL (T)", "mean"), ("ECE", "ECE (T)", "ece"), ("RNK", "RNK", "mean"),
+                ("NLL", "NLL (T)", "mean"), ("ECE", "ECE (T)", "ece:conf"),
+                ("ECE_motionT", "ECE (T/motion)", "ece:conf_motionT"), ("RNK", "RNK", "mean"),
                 ("viol_top1/all", "RuleViol₁", "mean"))
 #: The metric whose detectable difference the protocol is sized for.
 SIZING_METRIC = "minADE_1"
@@ -169,6 +171,8 @@ def _row_metrics(row: Row, metrics: dict[str, Any], sub: dict[str, np.ndarray]) 
         if v.dtype.kind in "fiub" and key not in ("sample_idx", "gt_class", "top1", "ood", "velocity"):
             out[key] = float(np.mean(v)) if n else math.nan
     out["ECE"], out["ECE_raw"] = ece(sub, "conf"), ece(sub, "conf_raw")
+    if "conf_motionT" in sub:
+        out["ECE_motionT"] = ece(sub, "conf_motionT")
     if "velocity" in sub:  # the breakdown of the row's samples (runs evaluated before it have none)
         out["calibration"] = calibration_breakdown(sub, temperature=metrics.get("posthoc_temperature"))
     for key in [k for k in sub if k.startswith("active/")]:
@@ -223,9 +227,10 @@ def paired_stats(protocol: Protocol, results: dict[str, list[dict[str, Any]]],
                     raise ValueError(f"{r.label} and {ref.label} were evaluated on different test samples")
             entry: dict[str, Any] = {"reference": ref.slug}
             for key, _, kind in DIFF_METRICS:
-                stat = st.ece_statistic("conf") if kind == "ece" else st.mean_statistic(key)
-                if kind == "mean" and key not in cols[0]:
-                    continue
+                conf_col = kind.split(":", 1)[1] if kind.startswith("ece:") else None
+                if (cols[0].get(conf_col or key) is None or ref_cols[0].get(conf_col or key) is None):
+                    continue  # runs evaluated before the column existed
+                stat = st.ece_statistic(conf_col) if conf_col else st.mean_statistic(key)
                 model_vals = [m.get(key, math.nan) for m in results[r.slug]]
                 ref_vals = [m.get(key, math.nan) for m in results[ref.slug]]
                 by_seed = st.paired_seed_interval(model_vals, ref_vals)

@@ -46,3 +46,35 @@ def test_rejects_bad_shapes():
         fit_temperature(torch.zeros(0, 3), torch.zeros(0, dtype=torch.long))
     with pytest.raises(ValueError, match="N, K"):
         fit_temperature(torch.zeros(4, 3), torch.zeros(5, dtype=torch.long))
+
+
+def test_one_temperature_per_group_recovers_opposite_errors():
+    """Two groups erring in opposite directions (over-confident: labels drawn at T = 2;
+    under-confident: at T = 0.5): one pooled T cannot fit both, one per group recovers each."""
+    from model.calibration import apply_group_temperatures, fit_group_temperatures
+
+    a, ya = _draw(8000, 6, 2.0, seed=3)
+    b, yb = _draw(8000, 6, 0.5, seed=4)
+    lp, y = torch.cat([a, b]), torch.cat([ya, yb])
+    groups = ["standstill"] * len(a) + ["moving"] * len(b)
+    t = fit_group_temperatures(lp, y, groups)
+    assert abs(t["standstill"] - 2.0) / 2.0 < 0.08 and abs(t["moving"] - 0.5) / 0.5 < 0.08
+    assert t["*"] == pytest.approx(fit_temperature(lp, y))
+    p = apply_group_temperatures(lp, groups, t)
+    pooled = apply_temperature(lp, t["*"])
+    nll = lambda q: float(-torch.log(q.gather(1, y[:, None])).mean())  # noqa: E731
+    assert nll(p) < nll(pooled) < nll(torch.softmax(lp, -1))
+    torch.testing.assert_close(p[:3], apply_temperature(lp[:3], t["standstill"]))
+
+
+def test_a_small_or_unseen_group_takes_the_pooled_temperature():
+    from model.calibration import apply_group_temperatures, fit_group_temperatures
+
+    lp, y = _draw(500, 4, 1.5, seed=5)
+    groups = ["moving"] * 490 + ["unknown"] * 10  # 10 < MIN_GROUP_COUNT
+    t = fit_group_temperatures(lp, y, groups)
+    assert t["unknown"] == t["*"] and t["moving"] != t["*"]
+    p = apply_group_temperatures(lp[:2], ["standstill", "moving"], t)  # standstill never seen
+    torch.testing.assert_close(p[0], apply_temperature(lp[:1], t["*"])[0])
+    with pytest.raises(ValueError, match="one group per sample"):
+        fit_group_temperatures(lp, y, groups[:-1])

@@ -16,12 +16,13 @@ def test_full_protocol_table(tiny_artifacts, tmp_path):
     text = table.read_text()
     lines = [ln for ln in text.splitlines() if ln.startswith("| ")]
     header = lines[0]
-    for col in ("minADE₁", "minADE₅", "minFDE₁", "NLL raw", "NLL (T)", "ECE raw", "ECE (T)", "RNK", "RuleViol₁"):
+    for col in ("minADE₁", "minADE₅", "minFDE₁", "NLL raw", "NLL (T)", "ECE raw", "ECE (T)", "ECE (T/motion)", "RNK",
+                "RuleViol₁"):
         assert col in header
     labels = [r.label for r in PROTOCOLS["full"].rows]
     for label in labels:
         row = next(ln for ln in lines if ln.startswith(f"| {label} |"))
-        assert row.count("±") == 9
+        assert row.count("±") == 10
     # paired differences vs SNGP_U for every other row, rule violations, prior quality, figures
     assert "**Paired difference vs SNGP_U (without rules)**" in text
     diff_rows = [ln for ln in text.split("**Paired difference", 1)[1].split("**Rule violations", 1)[0]
