@@ -79,3 +79,18 @@ def held() -> Iterator[None]:
                     previous(signal.SIGINT, None)
                 elif previous == signal.SIG_DFL:
                     signal.raise_signal(signal.SIGINT)
+
+
+def caused_by_interrupt(exc: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is in ``exc``'s cause/context chain: a Ctrl-C inside an
+    extension module's initialisation or a library's callback often surfaces as that library's
+    own error (``ImportError: initialization failed``, a pydantic error, DuckDB's "Query
+    interrupted")."""
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, KeyboardInterrupt):
+            return True
+        seen.add(id(e))
+        e = e.__cause__ or e.__context__
+    return False

@@ -15,13 +15,14 @@ from pathlib import Path
 BIN = Path(sys.executable).parent
 
 
-def _sh(*args: str, cwd: Path) -> str:
-    """Run a console script like a shell does; its stdout, stripped (stderr is free to chatter)."""
+def _sh(*args: str, cwd: Path, raw: bool = False) -> str:
+    """Run a console script like a shell does; its stdout, stripped unless ``raw`` (stderr is free
+    to chatter)."""
     env = {**os.environ, "COLUMNS": "100"}
     out = subprocess.run([str(BIN / args[0]), *args[1:]], cwd=cwd, capture_output=True, text=True,
                          timeout=600, env=env)
     assert out.returncode == 0, f"{' '.join(args)} exited {out.returncode}:\n{out.stderr[-3000:]}"
-    return out.stdout.strip()
+    return out.stdout if raw else out.stdout.strip()
 
 
 def test_world_build_train_evaluate_export_score_predict(tmp_path):
@@ -32,18 +33,22 @@ def test_world_build_train_evaluate_export_score_predict(tmp_path):
         world = _sh("shift-label", "world", "--preset", "mini", "--out", "world", "--quiet", cwd=home)
         assert world.startswith("wrote ") and (home / "world" / "v1.0-mini").is_dir()
 
+        # with its progress bars on (they go to stderr): stdout is the dataset directory, one line
         ds = _sh("shift-label", "build", "--dataroot", "world", "--version", "v1.0-mini", "--out", "art",
-                 "--workers", "0", "--limit", "24", "--anchors-k", "16", "--raster", "test", "--quiet", cwd=home)
-        ds_dir = home / ds  # stdout is the dataset directory and nothing else
-        assert "\n" not in ds and (ds_dir / "manifest.json").is_file(), ds
+                 "--workers", "0", "--limit", "24", "--anchors-k", "16", "--raster", "test", cwd=home, raw=True)
+        assert ds.count("\n") == 1 and ds.endswith("\n") and not ds.startswith("\n"), repr(ds)
+        ds = ds.strip()
+        ds_dir = home / ds
+        assert (ds_dir / "manifest.json").is_file(), ds
         assert {r["id"] for r in json.loads((ds_dir / "manifest.json").read_text())["rules"]} >= {"drivable_area"}
 
         config = _sh("shift-train", "run", "-a", str(ds_dir), "-o", "run", "--preset", "smoke", "--print-config",
                      cwd=home)
         assert "[model]" in config and 'backbone = "tiny"' in config and not (home / "run").exists()
 
-        _sh("shift-train", "run", "-a", str(ds_dir), "-o", "run", "--preset", "smoke", "--no-evaluate", "--quiet",
-            cwd=home)
+        trained = _sh("shift-train", "run", "-a", str(ds_dir), "-o", "run", "--preset", "smoke", "--no-evaluate",
+                      cwd=home, raw=True)
+        assert trained == "", repr(trained)  # progress and the summary line are on stderr
         stats = json.loads(_sh("shift-label", "stats", "--artifacts", str(ds_dir), "--json", cwd=home))
         assert {"compliance", "activity", "informativeness", "failures"} <= set(stats)
 

@@ -64,8 +64,21 @@ class LLMTimeout(LLMError):
 
 
 def resolve_host(host: str | None) -> str:
-    h = host or os.environ.get("OLLAMA_HOST") or DEFAULT_HOST
-    return h if "://" in h else f"http://{h}"
+    """``--host``, else ``$OLLAMA_HOST``, else the default, as a URL; a malformed one (a port that
+    is not a number or out of range, spaces) is one LLMError naming it."""
+    from urllib.parse import urlsplit
+
+    h = (host or os.environ.get("OLLAMA_HOST") or DEFAULT_HOST).strip()
+    url = h if "://" in h else f"http://{h}"
+    where = "--host" if host else ("$OLLAMA_HOST" if os.environ.get("OLLAMA_HOST") else "the default host")
+    try:
+        parts = urlsplit(url)
+        parts.port  # noqa: B018 - raises for a bad port
+        if not parts.hostname or any(c.isspace() for c in h):
+            raise ValueError("no host name")
+    except ValueError as exc:
+        raise LLMError(f"{where} {h!r} is not host[:port] ({exc}); pass e.g. --host 127.0.0.1:11434") from None
+    return url
 
 
 @dataclass

@@ -16,6 +16,7 @@ repository checkout). Everything below it is a relative, documented path:
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import signal
@@ -35,8 +36,15 @@ class Workspace:
 
     @staticmethod
     def resolve(root: str | Path | None = None) -> Workspace:
-        r = root or os.environ.get("SHIFT_WORKSPACE") or Path.cwd()
-        return Workspace(Path(r).resolve())
+        """``root`` (``--workspace``), else ``$SHIFT_WORKSPACE``, else the current directory; an
+        existing directory (a missing one or a file is an OSError naming it, one line in the CLI)."""
+        given = root or os.environ.get("SHIFT_WORKSPACE")
+        path = Path(given or Path.cwd()).resolve()
+        if given and not path.is_dir():
+            code = errno.ENOTDIR if path.exists() else errno.ENOENT
+            raise OSError(code, "not a workspace directory: pass --workspace DIR (an existing folder; its "
+                                "rules/ and data/ are created as needed)", str(given))
+        return Workspace(path)
 
     @property
     def rules_dir(self) -> Path:

@@ -37,7 +37,7 @@ def build(
     workers: int = typer.Option(None, "--workers", help="Dask LocalCluster workers (default: one per core); 0 runs in-process, serially."),
     scheduler: str = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler, e.g. tcp://host:8786 (paths must be shared)."),
     scheduler_file: Path = typer.Option(None, "--scheduler-file", help="Or the JSON file an existing Dask scheduler wrote (`dask scheduler --scheduler-file F`; paths must be shared)."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the mini val-scene draw and the set-cover subsample."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of the mini val-scene draw and the set-cover subsample."),
     chunk_size: int = typer.Option(64, "--chunk-size", help="Samples per Dask task (and per raster shard / labels part)."),
     limit: int = typer.Option(None, "--limit", help="Only N prediction tokens of each split, evenly strided over its scenes (quick builds)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
@@ -54,9 +54,12 @@ def build(
     fix); 130 interrupted (finished chunks kept, re-run to resume).
     """
     try:
-        _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
+        # imported while Ctrl-C is still held from start-up: one inside an extension module's
+        # initialisation (scipy, shapely) surfaces as an ImportError, not a KeyboardInterrupt
         from pipeline.labelling.job import BuildConfig, default_rules_dir
         from pipeline.labelling.job import build as run_build
+
+        _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
         # (default_rules_dir imports the rule kit and shapely: still start-up)
 
         cfg = BuildConfig(
@@ -90,6 +93,12 @@ def build(
     except OSError as exc:  # not a full or read-only disk (those are BuildErrors): still one line
         _fail(f"{exc.filename or out}: {exc.strerror or exc}; check the path and the permissions, then "
               f"re-run the same command (finished chunks are kept in {out}/cache/)")
+    except Exception as exc:
+        if not _sigint.caused_by_interrupt(exc):  # e.g. an ImportError of a lazy import that a Ctrl-C broke
+            raise
+        _err.print(f"interrupted: finished chunks are kept in {out}/cache/; re-run the same command to resume",
+                   highlight=False, soft_wrap=True, markup=False)
+        raise typer.Exit(code=130) from None
     except KeyboardInterrupt:
         _err.print(f"interrupted: finished chunks are kept in {out}/cache/; re-run the same command to resume",
                    highlight=False, soft_wrap=True, markup=False)
@@ -112,13 +121,20 @@ def stats(
 ) -> None:
     """Rule statistics with DuckDB: compliance per rule x split x city, activity, and informativeness
     (how often the ground-truth anchor violates each rule)."""
-    _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
-    from pipeline.labelling.stats import compute_stats
-
     try:
-        tables = compute_stats(artifacts)
+        # Ctrl-C stays held through the imports and the queries (seconds): inside a DuckDB query
+        # it would come out as DuckDB's RuntimeError, mid-import as anything; it is taken after
+        from pipeline.labelling.stats import compute_stats
+
+        _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
+        with _sigint.held():
+            tables = compute_stats(artifacts)
     except BuildError as exc:
         _fail(str(exc))
+    except KeyboardInterrupt:
+        _err.print("interrupted: nothing was written; re-run the same command", highlight=False, soft_wrap=True,
+                   markup=False)
+        raise typer.Exit(code=130) from None
     if as_json:
         import json
 

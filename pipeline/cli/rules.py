@@ -91,7 +91,9 @@ F = TypeVar("F", bound=Callable[..., None])
 
 
 def _fail(console: Console, msg: str, code: int = EXIT_BAD_INPUT) -> None:
-    console.print(f"[bold red]error:[/bold red] {msg}", highlight=False)
+    """One ``error:`` line on stderr (whichever console the command prints its results to) and exit."""
+    err = console if console.stderr else Console(stderr=True, highlight=False, soft_wrap=True)
+    err.print(f"[bold red]error:[/bold red] {msg}", highlight=False)
     raise typer.Exit(code)
 
 
@@ -123,7 +125,13 @@ def _guarded(kept: str) -> Callable[[F], F]:
                 fn(*args, **kwargs)
             except KeyboardInterrupt as exc:
                 _interrupted(str(exc) or kept)
-            except OSError as exc:
+            except typer.Exit:
+                raise
+            except Exception as exc:
+                if _sigint.caused_by_interrupt(exc):  # a Ctrl-C inside an import or a library callback
+                    _interrupted(kept)
+                if not isinstance(exc, OSError):
+                    raise
                 _fail_escaped(Console(stderr=True, highlight=False, soft_wrap=True), _os_error(exc))
 
         return wrapped  # type: ignore[return-value]
@@ -172,6 +180,8 @@ def generate(
     err = Console(stderr=True, highlight=False, soft_wrap=True)
     if not rule.strip():
         _fail(err, "the rule text is empty", 2)
+    if not model.strip():
+        _fail(err, "--model is empty: pass the Ollama model that writes the code (e.g. --model llama3.3)", 2)
     ws = Workspace.resolve(workspace)
     root = ws.dataroot(dataroot)
     cfg = GenerateConfig(
@@ -444,6 +454,8 @@ def keys(
             signer = trust.local_signer(workspace=None)
             console.print(f"signing key {signer.key_id}: {signer.path}", markup=False)
         if trust_file is not None:
+            if not Path(trust_file).is_file():
+                _fail(console, f"--trust {trust_file}: not a file (pass the .pub file of the key to trust)")
             pub = trust.parse_public(Path(trust_file).read_bytes(), str(trust_file))
             kid = trust.key_id_of(pub)
             dest = d / "trusted" / f"{kid}.pub"

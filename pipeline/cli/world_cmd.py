@@ -8,6 +8,8 @@ import typer
 
 from pipeline import sigint as _sigint
 
+#: More world processes than this only waits on each other (a scene is one task; mini has 10).
+MAX_WORKERS = 256
 PRESET_HELP = "mini (the 10 v1.0-mini scenes, seconds), small (~100 trainval scenes), full (all 850 trainval scenes)."
 
 
@@ -19,14 +21,14 @@ def world(
         "-o",
         help="Directory to write the dataroot into (created; must be empty unless --force).",
     ),
-    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the traffic simulation (maps are fixed), >= 0."),
+    seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of the traffic simulation (maps are fixed), 0 .. 2^32-1."),
     force: bool = typer.Option(
         False,
         "--force",
         help="Replace a non-empty --out (atomically, after the new world is complete).",
     ),
     workers: int = typer.Option(
-        0, "--workers", min=0, help="Worker processes (0 = one per CPU). Output does not depend on it."
+        0, "--workers", min=0, max=MAX_WORKERS, help=f"Worker processes (0 = one per CPU, at most {MAX_WORKERS}). Output does not depend on it."
     ),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -35,8 +37,10 @@ def world(
     Boston drives on the right over a grid with signalised and stop-sign junctions; the three Singapore maps drive on the left with curved roads, T-junctions, a yield merge, a roundabout and a five-leg junction. Traffic obeys hidden signal phases, stop signs, yields and pedestrians, except a small recorded fraction of violations (DIR/shift_world/violations.json). The result loads with NuScenes, NuScenesMap, PredictHelper and get_prediction_challenge_split unmodified; the write is atomic (a hidden sibling directory renamed at the end).
     """
     try:
-        _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
+        # still under the start-up hold
         from pipeline.world.generate import WorldError, generate_world
+
+        _sigint.release(typer.Exit)  # a Ctrl-C held since start-up: one line, exit 130
     except KeyboardInterrupt:
         typer.echo(_sigint.STOPPED_EARLY, err=True)
         raise typer.Exit(130) from None

@@ -281,9 +281,14 @@ def load_anchor_pkl(path: str | os.PathLike) -> AnchorSet:
     try:
         with open(path, "rb") as fh:
             obj = pickle.load(fh)
-    except (OSError, pickle.UnpicklingError, EOFError) as exc:
-        raise ValueError(f"cannot read anchor pickle {path}: {exc}") from exc
-    arr = np.asarray(obj, dtype=np.float32)
+    except Exception as exc:  # noqa: BLE001 - a file that is not such a pickle raises anything
+        raise ValueError(f"--anchors-pkl {path} is not an anchor pickle ({type(exc).__name__}: "
+                         f"{' '.join(str(exc).split())[:200]}): pass an official CoverNet epsilon_<m>.pkl "
+                         "(a pickled list of 12x2 arrays)") from None
+    try:
+        arr = np.asarray(obj, dtype=np.float32)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"--anchors-pkl {path} does not hold an array of trajectories ({exc}); expected [K, 12, 2]") from None
     if arr.ndim != 3 or arr.shape[1:] != (NUM_STEPS, 2):
         raise ValueError(f"anchor pickle {path} holds shape {arr.shape}, expected [K, 12, 2]")
     # The official files are named epsilon_<eps>.pkl; the name is the only record of epsilon.

@@ -75,12 +75,22 @@ def default_rules_dir() -> Path:
     return Path("rules") if Path("rules").is_dir() else DEFAULT_RULES_DIR
 
 
+def max_workers() -> int:
+    """The most Dask workers a local build starts: 4 per core."""
+    return 4 * (os.cpu_count() or 1)
+
+
 def check_numbers(cfg: BuildConfig) -> None:
     """Every numeric setting, before anything starts (a negative worker count would start a
     cluster with no workers and wait forever)."""
     bad = []
     if cfg.workers is not None and cfg.workers < 0:
         bad.append(f"--workers {cfg.workers} (use 0 for in-process, or a positive count)")
+    if cfg.workers is not None and cfg.workers > max_workers():
+        bad.append(f"--workers {cfg.workers} (at most {max_workers()}: 4 per core of this machine; each worker "
+                   "holds the devkit and the maps, about 0.5-1 GB)")
+    if not 0 <= cfg.seed < 2**32:
+        bad.append(f"--seed {cfg.seed} (must be in 0 .. 2^32-1)")
     if cfg.chunk_size < 1:
         bad.append(f"--chunk-size {cfg.chunk_size} (must be >= 1)")
     if cfg.anchors_k < 1:
@@ -113,6 +123,11 @@ def validate_inputs(cfg: BuildConfig) -> ValidatedInputs:
             f"{dataroot} has no {cfg.version}/ table directory (found: {', '.join(present) or 'none'}); "
             f"pass the --version that the dataroot holds"
         )
+    out = Path(cfg.out)
+    if (out / "manifest.json").is_file() or out.resolve() == dataroot:
+        what = "a published dataset directory" if (out / "manifest.json").is_file() else "the dataroot itself"
+        raise BuildError(f"--out {cfg.out} is {what}: pass the folder that holds datasets (the --out of the "
+                         "build that made it), or a new one")
     from pipeline.labelling.inputs import check_prediction_split
 
     check_prediction_split(dataroot)

@@ -11,7 +11,12 @@ from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION
 def _connect(ds_dir: Path):
     import duckdb
 
-    manifest = read_dataset_manifest(ds_dir, f"delete {ds_dir} and re-run `shift-label build`")
+    if not (ds_dir / "manifest.json").is_file():
+        found = sorted(p.parent.name for p in ds_dir.glob("ds-*/manifest.json")) if ds_dir.is_dir() else []
+        hint = f" (it holds {', '.join(found)}: pass one of those)" if found else ""
+        raise BuildError(f"--artifacts {ds_dir} is not a dataset directory (no manifest.json){hint}: pass the "
+                         "OUT/ds-<hash> folder that `shift-label build` printed")
+    manifest = read_dataset_manifest(ds_dir, "re-run `shift-label build` (its --out) to write it again")
     if manifest.get("schema_version") != ARTIFACT_SCHEMA_VERSION:
         raise BuildError(
             f"{ds_dir} has artifact schema {manifest.get('schema_version')}, this tool reads "
@@ -24,8 +29,14 @@ def _connect(ds_dir: Path):
         con.execute(f"CREATE VIEW labels AS SELECT * FROM read_parquet('{labels_glob}', hive_partitioning = true)")
         con.execute(f"CREATE VIEW samples AS SELECT * FROM read_parquet('{samples}')")
     except duckdb.Error as exc:
-        raise BuildError(f"cannot read the Parquet tables of {ds_dir}: {exc}") from None
+        raise BuildError(f"cannot read the Parquet tables of {ds_dir}: {_first_line(exc)}; re-run "
+                         "`shift-label build` (its --out) to write them again") from None
     return con, manifest
+
+
+def _first_line(exc: BaseException) -> str:
+    """DuckDB's messages carry the SQL and a caret on further lines: the first line only."""
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 def _rows(con, sql: str) -> tuple[list[str], list[tuple]]:
@@ -34,7 +45,8 @@ def _rows(con, sql: str) -> tuple[list[str], list[tuple]]:
     try:
         cur = con.execute(sql)
     except duckdb.Error as exc:
-        raise BuildError(f"query failed (corrupt or foreign Parquet?): {exc}") from None
+        raise BuildError(f"query failed (corrupt or foreign Parquet?): {_first_line(exc)}; re-run "
+                         "`shift-label build` (its --out) to write the tables again") from None
     return [d[0] for d in cur.description], cur.fetchall()
 
 

@@ -122,6 +122,9 @@ def check_target(out: Path | None, preset: str, force: bool) -> Path:
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise WorldError(f"--out {out} is a file, not a directory: pass a directory path")
+    if out.is_dir() and ((out / "manifest.json").is_file() or (out / "cache").is_dir() or (out / ".build.lock").exists()):
+        raise WorldError(f"--out {out} holds a `shift-label build` dataset or cache, not a world: choose another "
+                         "directory (--force never replaces a dataset)")
     if out.is_dir() and any(out.iterdir()) and not force:
         raise WorldError(
             f"--out {out} exists and is not empty: pass --force to replace it, or choose another directory"
@@ -313,7 +316,7 @@ def generate_world(
     p = get_preset(preset)
     if scene_limit is not None:
         p = replace(p, scenes=p.scenes[: max(1, int(scene_limit))])
-    workers = max(1, int(workers if workers is not None else (os.cpu_count() or 1)))
+    workers = max(1, min(int(workers if workers is not None else (os.cpu_count() or 1)), len(p.scenes)))
     _clean_stale(out)
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()

@@ -18,8 +18,8 @@ ENTRY = {"label": "import sys; from pipeline.cli.label import app; sys.exit(app(
          "rules": "import sys; from pipeline.cli.rules import app; sys.exit(app())"}
 
 
-@pytest.mark.parametrize("command", ["world", "build", "index"])
-def test_sigint_early_is_one_interrupted_line(tmp_path, command, mini_world):
+@pytest.mark.parametrize("command", ["world", "build", "index", "stats"])
+def test_sigint_early_is_one_interrupted_line(tmp_path, command, mini_world, request):
     for i, delay in enumerate((0.1, 0.3, 0.6, 1.0, 1.5)):
         out = tmp_path / f"o{i}"
         args = (["world", "--preset", "mini", "--out", str(out), "--workers", "1", "--quiet"] if command == "world"
@@ -28,7 +28,9 @@ def test_sigint_early_is_one_interrupted_line(tmp_path, command, mini_world):
                       "--workers", "0", "--limit", "8", "--anchors-k", "6", "--raster", "test", "--quiet"]
                 if command == "build"
                 # shift-rules: a retrieval index built from nothing (the map-API corpus, seconds)
-                else ["index", "--embedder", "hashing", "--workspace", str(out)])
+                else ["index", "--embedder", "hashing", "--workspace", str(out)] if command == "index"
+                # DuckDB queries: a Ctrl-C inside one is DuckDB's own RuntimeError unless held
+                else ["stats", "--artifacts", str(request.getfixturevalue("mini_artifacts"))])
         out.mkdir(exist_ok=True) if command == "index" else None
         entry = ENTRY["rules" if command == "index" else "label"]
         p = subprocess.Popen([sys.executable, "-c", entry, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
