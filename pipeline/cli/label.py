@@ -10,28 +10,14 @@ from pipeline import sigint as _sigint
 # _sigint.release first thing inside its try block), so typer never turns it into a silent 130.
 _sigint.hold()
 try:
-    import typer
-
     from pipeline.cli import build_cmd, devkit_eval_cmd, world_cmd
-    from pipeline.cli.oneline import OneLineErrors
+    from pipeline.cli.oneline import HeldStartTyper
 finally:
     _sigint.release()
 
 
-class _App(typer.Typer):
-    """The `shift-label` entry point: SIGINT held from the call until the command's body."""
-
-    def __call__(self, *args, **kwargs):
-        _sigint.hold()
-        try:
-            return super().__call__(*args, **kwargs)
-        finally:
-            _sigint.restore()  # no command ran (--help, a usage error): as it was
-
-
-app = _App(
+app = HeldStartTyper(
     name="shift-label",
-    cls=OneLineErrors,
     help=(
         "Build the data of SHIFT: generate the embedded nuScenes-format world (`world`), label every "
         "anchor of every prediction sample with the approved rules and write the training artifacts "

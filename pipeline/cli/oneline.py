@@ -4,7 +4,8 @@ and ``--help`` without a ``<bool>`` after each flag.
 A value of the wrong type (``--limit abc``), an unknown option or a missing argument is bad input:
 one line on stderr naming the problem and where the options are listed, exit 2, instead of
 click's usage box. Used as the group class of ``shift-label`` and ``shift-rules``
-(``typer.Typer(cls=OneLineErrors)``), so it holds for the console scripts and for ``CliRunner``.
+(``HeldStartTyper``, which also holds Ctrl-C until the command's handler), so it holds for the
+console scripts and for ``CliRunner``.
 """
 
 from __future__ import annotations
@@ -13,6 +14,8 @@ import sys
 
 import typer
 from typer.core import TyperGroup
+
+from pipeline import sigint
 
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
@@ -69,3 +72,19 @@ class OneLineErrors(TyperGroup):
                              "decided before it is kept\n")
             sys.exit(EXIT_INTERRUPTED)
         sys.exit(rv if isinstance(rv, int) else 0)  # typer.Exit(code) comes back as its code
+
+
+class HeldStartTyper(typer.Typer):
+    """A CLI entry point that holds Ctrl-C from the call until the command's body has its own
+    handler (each command releases it first thing: ``sigint.release(typer.Exit)``), so typer never
+    turns a Ctrl-C in between into a silent 130; its group is :class:`OneLineErrors`."""
+
+    def __init__(self, **kwargs):
+        super().__init__(cls=OneLineErrors, **kwargs)
+
+    def __call__(self, *args, **kwargs):
+        sigint.hold()
+        try:
+            return super().__call__(*args, **kwargs)
+        finally:
+            sigint.restore()  # no command ran (--help, a usage error): as it was

@@ -34,27 +34,13 @@ try:
     import typer
     from rich.console import Console
 
-    from pipeline.cli.oneline import OneLineErrors
+    from pipeline.cli.oneline import HeldStartTyper
 finally:
     _sigint.release()
 
 
-class _App(typer.Typer):
-    """The `shift-rules` entry point: SIGINT held from the call until the command's body (each
-    command's ``_guarded`` wrapper releases it first thing), so typer never turns a Ctrl-C in
-    between into a silent 130."""
-
-    def __call__(self, *args, **kwargs):
-        _sigint.hold()
-        try:
-            return super().__call__(*args, **kwargs)
-        finally:
-            _sigint.restore()  # no command ran (--help, a usage error): as it was
-
-
-app = _App(
+app = HeldStartTyper(
     name="shift-rules",
-    cls=OneLineErrors,
     help=(
         "Author traffic-rule checks with a local LLM and a human in the loop. `generate` drafts a "
         "rule function from a natural-language rule (RAG over the nuScenes map API + Ollama), "
