@@ -52,6 +52,27 @@ def _read_predictions(path: Path) -> list[dict[str, Any]]:
     return records
 
 
+def _check_records(records: list[dict[str, Any]], path: Path, steps: int) -> None:
+    """What the devkit's Prediction does not check: [modes, steps, 2] trajectories at 2 Hz over
+    the config's horizon, finite values, probabilities, one record per (instance, sample)."""
+    import numpy as np
+
+    seen: set[tuple[str, str]] = set()
+    for i, r in enumerate(records):
+        pred, prob = np.asarray(r["prediction"], dtype=np.float64), np.asarray(r["probabilities"], dtype=np.float64)
+        where = f"--predictions {path}: record {i} ({r['instance']}_{r['sample']})"
+        if pred.shape[1:] != (steps, 2):
+            raise DevkitEvalError(f"{where} has trajectories of shape {list(pred.shape[1:])}, the config needs "
+                                  f"[{steps}, 2] (x, y at 2 Hz over {steps // 2} s, global frame)")
+        if not (np.isfinite(pred).all() and np.isfinite(prob).all()) or (prob < 0).any():
+            raise DevkitEvalError(f"{where} holds non-finite coordinates or probabilities, or negative ones")
+        key = (r["instance"], r["sample"])
+        if key in seen:
+            raise DevkitEvalError(f"{where} repeats an earlier record's (instance, sample): one record per agent "
+                                  "and sample, or the metrics count it twice")
+        seen.add(key)
+
+
 def _flatten(results: dict[str, dict[str, list[float]]], config) -> dict[str, float]:
     ks = {m.name: list(getattr(m, "k_to_report", [])) for m in config.metrics}
     flat: dict[str, float] = {}
@@ -113,6 +134,7 @@ def score_predictions(predictions: str | Path, dataroot: str | Path, version: st
                               f"not annotations of {root / version} (e.g. {missing[0][0]}_{missing[0][1]}): "
                               "pass the --dataroot/--version the run's artifacts were built from")
     config = _load_config(config_name, helper, offroad)
+    _check_records(records, path, steps=int(round(config.seconds * 2)))
     raw = compute_metrics(records, helper, config)
     raw = json.loads(json.dumps(raw, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
     flat = _flatten(raw, config)

@@ -82,6 +82,11 @@ def prediction_input(dataroot: str, version: str, tokens: Sequence[str], *, rast
     tokens = tuple(str(t) for t in tokens)
     if not tokens:
         raise PredictionInputError("no tokens given")
+    from pathlib import Path
+
+    if not (Path(dataroot) / version).is_dir():
+        raise PredictionInputError(f"no nuScenes tables at {Path(dataroot) / version}: pass the dataroot that holds "
+                                   f"{version}/ and maps/, and its --version")
     nusc, helper = load_devkit(str(dataroot), version)
     rasterizer = make_rasterizer(helper, cfg)
     images, vel, acc, yr, poses, locations = [], [], [], [], [], []

@@ -53,6 +53,8 @@ def test_the_input_of_a_built_sample_is_the_stored_one(predictor, mini_artifacts
 def test_bad_tokens_and_rasters_are_refused(predictor, mini_world):
     with pytest.raises(PredictionInputError, match="not an annotation"):
         prediction_input(str(mini_world), "v1.0-mini", ["nope_nope"], raster=predictor.raster)
+    with pytest.raises(PredictionInputError, match="no nuScenes tables"):
+        prediction_input(str(mini_world), "v1.0-trainval", ["a_b"], raster=predictor.raster)
     with pytest.raises(PredictionInputError, match="unknown keys"):
         prediction_input(str(mini_world), "v1.0-mini", ["a_b"], raster={**predictor.raster, "zoom": 2})
     with pytest.raises(ValueError, match="the run's rasters are"):
