@@ -33,7 +33,7 @@ from rich.console import Console  # noqa: E402
 from rich.markup import escape  # noqa: E402
 from typer.core import TyperGroup  # noqa: E402
 
-from model.config import MODELS, Config, ConfigError, available_presets, load_config  # noqa: E402
+from model.config import MAX_SEED, MODELS, Config, ConfigError, available_presets, load_config  # noqa: E402
 
 _report_held(_held)
 
@@ -89,12 +89,37 @@ class _OneLineUsageErrors(TyperGroup):
         sys.exit(rv if isinstance(rv, int) else 0)  # typer.Exit(code) comes back as its code
 
 
+#: The Ctrl-C hold of a running `app()` (from its call until the command's body; none under
+#: typer's CliRunner, which does not go through ``__call__``).
+_call_hold: list[HeldSigint] = []
+
+STOPPED_EARLY = "interrupted: stopped before anything was written; re-run the same command"
+
+
+def _release_call_hold() -> None:
+    """First thing in a command's body (:func:`_guard`): stop holding Ctrl-C; one held since
+    start-up is one ``interrupted:`` line and exit 130 (never typer's silent 130)."""
+    while _call_hold:
+        held = _call_hold.pop()
+        if held.stop():
+            held.pending.clear()
+            sys.stderr.write(STOPPED_EARLY + "\n")
+            sys.stderr.flush()
+            raise typer.Exit(130)
+
+
 class _App(typer.Typer):
-    """The `shift-train` entry point: imports under the Ctrl-C hold, then runs the command."""
+    """The `shift-train` entry point: SIGINT held from the call until the command's body (the
+    imports, typer's parsing: a KeyboardInterrupt there is a silent 130 or a traceback)."""
 
     def __call__(self, *args, **kwargs):
-        _preload()
-        return super().__call__(*args, **kwargs)
+        _call_hold.append(HeldSigint().start())
+        try:
+            _preload()
+            return super().__call__(*args, **kwargs)
+        finally:
+            while _call_hold:  # no command ran (--help, a usage error): Ctrl-C as it was
+                _call_hold.pop().stop()
 
 
 app = _App(
@@ -114,22 +139,54 @@ app = _App(
 )
 err = Console(stderr=True)
 
-ArtifactsOpt = typer.Option(..., "--artifacts", "-a", help="Dataset dir written by `shift-label build` (holds manifest.json).")
-OutOpt = typer.Option(..., "--out", "-o", help="Run directory to create (or resume).")
+
+def _nonempty(flag: str, what: str, path: bool = False):
+    """Typer parser: an empty (or blank) value of ``flag`` is a usage error naming the fix; the
+    path ``''`` would otherwise mean the current directory."""
+
+    def parse(value):
+        if isinstance(value, str) and not value.strip():
+            raise typer.BadParameter(f"empty{' (it would mean the current directory)' if path else ''}: pass {what}")
+        return value
+
+    return parse
+
+
+def _nonempty_path(flag: str, what: str):
+    check = _nonempty(flag, what, path=True)
+    return lambda value: value if value is None or isinstance(value, Path) else Path(check(value))
+
+
+_ARTIFACTS_WHAT = "the dataset dir written by `shift-label build` (it holds manifest.json)"
+ArtifactsOpt = typer.Option(..., "--artifacts", "-a", help="Dataset dir written by `shift-label build` (holds manifest.json).",
+                            parser=_nonempty("--artifacts", _ARTIFACTS_WHAT))
+OutOpt = typer.Option(..., "--out", "-o", help="Run directory to create (or resume).",
+                      parser=_nonempty_path("--out", "the run directory to create (--out . for the current one)"))
 ModelOpt = typer.Option("shift", "--model", "-m", help=f"One of: {', '.join(MODELS)}.")
 PresetOpt = typer.Option("cpu-small", "--preset", "-p", help="Preset name (cpu-small, smoke, paper; `shift-train presets`) or a .toml path.")
 SetOpt = typer.Option(None, "--set", "-s", help="Override, repeatable: section.key=value (e.g. stage2.lr=0.01).")
 
 
-def _at_least(low: int, flag: str):
-    """Typer callback: an integer flag below ``low`` is one line + exit 2 (not Click's usage box)."""
+def _at_least(low: int, flag: str, high: int | None = None, why: str = ""):
+    """Typer callback: an integer flag below ``low`` (or above ``high``) is one line + exit 2 (not
+    Click's usage box)."""
 
     def check(value):
         if value is not None and value < low:
             _fail(f"{flag} must be >= {low}, got {value}")
+        if value is not None and high is not None and value > high:
+            _fail(f"{flag} must be <= {high}{why}, got {value}")
         return value
 
     return check
+
+
+def _seed_check(flag: str):
+    return _at_least(0, flag, MAX_SEED, " (2**32 - 1)")
+
+
+def _max_jobs() -> int:
+    return 4 * (os.cpu_count() or 1)
 
 
 def _parse_seeds(value: str) -> list[int]:
@@ -138,6 +195,8 @@ def _parse_seeds(value: str) -> list[int]:
     if text.lstrip("+-").isdigit() and "," not in text:
         if int(text) < 1:
             _fail(f"--seeds {value!r}: a count of seeds must be >= 1 (or pass a list, e.g. 0,1,2; the single seed 0 is 0,)")
+        if int(text) > 1000:
+            _fail(f"--seeds {value!r}: a count of seeds must be <= 1000 (or pass a list of seeds, e.g. 0,1,2)")
         return list(range(int(text)))
     try:
         seeds = [int(x) for x in text.split(",") if x.strip()]
@@ -147,6 +206,8 @@ def _parse_seeds(value: str) -> list[int]:
         _fail(f"--seeds {value!r}: no seed given; pass a count (e.g. 3) or seeds (e.g. 0,1,2)")
     if min(seeds) < 0:
         _fail(f"--seeds {value!r}: seeds must be >= 0")
+    if max(seeds) > MAX_SEED:
+        _fail(f"--seeds {value!r}: seeds must be <= {MAX_SEED} (2**32 - 1)")
     if len(set(seeds)) != len(seeds):
         _fail(f"--seeds {value!r}: a seed is repeated")
     return seeds
@@ -157,12 +218,15 @@ def _check_seeds(value: str) -> str:
     return value
 
 
-SeedOpt = typer.Option(None, "--seed", help="Random seed (run.seed, >= 0).", callback=_at_least(0, "--seed"))
+SeedOpt = typer.Option(None, "--seed", help="Random seed (run.seed, 0 .. 2**32 - 1).", callback=_seed_check("--seed"))
 DeviceOpt = typer.Option(None, "--device", help="auto | cpu | cuda[:N] (run.device).")
 ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run from its last checkpoint.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 PrintConfigOpt = typer.Option(False, "--print-config", help="Print the resolved config (preset + --set, as TOML) "
                               "on stdout and exit without training.")
+
+
+_ROLES = ("train", "val", "test")
 
 
 def _fail(msg: str) -> None:
@@ -227,23 +291,50 @@ def _refuse_existing_run(out: Path, resume: bool) -> None:
               f"(or delete {out}) to train from scratch")
 
 
+def _interrupt_in_chain(e: BaseException) -> bool:
+    """Whether a KeyboardInterrupt is in ``e``'s ``__cause__`` / ``__context__`` chain (a Ctrl-C
+    that landed inside an import surfaces as "ImportError: initialization failed", a library's
+    own error, ...)."""
+    todo, seen = [e], set()
+    while todo:
+        x = todo.pop()
+        if x is None or id(x) in seen:
+            continue
+        if isinstance(x, KeyboardInterrupt):
+            return True
+        seen.add(id(x))
+        todo += [x.__cause__, x.__context__]
+    return False
+
+
+def _interrupted(msg: str) -> None:
+    msg = msg or ("stopped before an epoch finished; files already finished are kept: re-run the same "
+                  "command with --resume to continue")
+    err.print(f"[bold yellow]interrupted:[/] {escape(msg)}", highlight=False, soft_wrap=True)
+    raise typer.Exit(130) from None
+
+
 def _guard(fn):
     """Turn the known bad-input errors into one line + exit 2 (others keep their traceback)."""
 
     @functools.wraps(fn)
     def wrapped(*args, **kwargs):
         try:
+            _release_call_hold()  # a Ctrl-C held since start-up: one line, exit 130
             return fn(*args, **kwargs)
-        except _known_errors() as e:
-            _fail(str(e) if not isinstance(e, FileNotFoundError) else f"file not found: {e.filename or e}")
-        except OSError as e:  # any other IO failure: one line, not a traceback
-            _fail(f"{e.filename or 'I/O'}: {e.strerror or e}; check the path, the free space and the permissions "
-                  "(finished files are intact: re-run the same command with --resume)")
+        except (typer.Exit, typer.Abort):
+            raise
         except KeyboardInterrupt as e:  # Ctrl-C: what was kept and how to resume
-            msg = str(e) or ("stopped before an epoch finished; files already finished are kept: re-run the same "
-                             "command with --resume to continue")
-            err.print(f"[bold yellow]interrupted:[/] {escape(msg)}", highlight=False, soft_wrap=True)
-            raise typer.Exit(130) from None
+            _interrupted(str(e))
+        except Exception as e:
+            if _interrupt_in_chain(e):  # Ctrl-C inside an import, re-raised as ImportError & co.
+                _interrupted("")
+            if isinstance(e, _known_errors()):
+                _fail(str(e) if not isinstance(e, FileNotFoundError) else f"file not found: {e.filename or e}")
+            if isinstance(e, OSError):  # any other IO failure: one line, not a traceback
+                _fail(f"{e.filename or 'I/O'}: {e.strerror or e}; check the path, the free space and the permissions "
+                      "(finished files are intact: re-run the same command with --resume)")
+            raise
 
     return wrapped
 
@@ -320,10 +411,11 @@ def evaluate_cmd(
     role: str = typer.Option(None, "--role", help="train | val | test (default eval.role = test)."),
     figures: int = typer.Option(None, "--figures", help="Number of BEV figures (eval.n_qualitative, >= 0).",
                                 callback=_at_least(0, "--figures")),
-    artifacts: str = typer.Option(None, "--artifacts", "-a", help="Use another artifact dir (same anchors)."),
+    artifacts: str = typer.Option(None, "--artifacts", "-a", help="Use another artifact dir (same anchors).",
+                                  parser=_nonempty("--artifacts", _ARTIFACTS_WHAT)),
     device: str = DeviceOpt,
     eval_seed: int = typer.Option(0, "--seed", help="Evaluation seed of the Monte-Carlo passes (recorded as eval_seed).",
-                                  callback=_at_least(0, "--seed")),
+                                  callback=_seed_check("--seed")),
     batch_size: int = typer.Option(None, "--batch-size", help="Evaluation batch size (data.eval_batch_size); "
                                    "the metrics do not depend on it.", callback=_at_least(1, "--batch-size")),
     quiet: bool = QuietOpt,
@@ -332,6 +424,8 @@ def evaluate_cmd(
     """Score a trained run: metrics.json, per_sample.parquet, reliability diagram and BEV figures in RUN_DIR/eval/."""
     from model.evaluate import evaluate_run
 
+    if role is not None and role not in _ROLES:
+        raise ConfigError(f"--role {role!r}: choose one of {', '.join(_ROLES)}")
     with _progress_bar(quiet, "evaluate") as bar:
         metrics = evaluate_run(run_dir, role=role, n_qualitative=figures, device=device, artifacts=artifacts,
                                seed=eval_seed, batch_size=batch_size, progress=bar)
@@ -343,16 +437,18 @@ def evaluate_cmd(
 def experiment(
     name: str = typer.Argument(..., help="full | reduced | geo | ablation (the paper's Tables I-IV), or all (the four in turn, + OUT/index.md)."),
     artifacts: str = ArtifactsOpt,
-    out: Path = typer.Option(Path("results"), "--out", "-o", help="Results root; writes OUT/NAME/."),
+    out: Path = typer.Option(Path("results"), "--out", "-o", help="Results root; writes OUT/NAME/.",
+                             parser=_nonempty_path("--out", "the results root (default results)")),
     seeds: str = typer.Option("0,1,2,3,4", "--seeds", help="Comma-separated seeds (>= 0), or a count (e.g. 3).",
                               callback=_check_seeds),
     preset: str = PresetOpt, sets: list[str] = SetOpt,
     rows: str = typer.Option(None, "--rows", help="Comma-separated row slugs or model names to run (default all)."),
     fresh: bool = typer.Option(False, "--fresh", help="Retrain even where finished runs exist."),
-    jobs: int = typer.Option(1, "--jobs", "-j", help="Runs trained in parallel processes (>= 1; 2 on a 2-core machine).",
-                             callback=_at_least(1, "--jobs")),
+    jobs: int = typer.Option(1, "--jobs", "-j", help="Runs trained in parallel processes (>= 1, at most 4 per CPU "
+                             "core; 2 on a 2-core machine).", callback=_at_least(1, "--jobs", _max_jobs(),
+                                                                          " (4 per CPU core)")),
     eval_seed: int = typer.Option(0, "--eval-seed", help="Evaluation seed of every run's Monte-Carlo passes.",
-                                  callback=_at_least(0, "--eval-seed")),
+                                  callback=_seed_check("--eval-seed")),
     quiet: bool = QuietOpt,
 ) -> None:
     """Run a named protocol over seeds and write OUT/NAME/table.md (mean ± std, paired differences vs SNGP_U
@@ -366,6 +462,7 @@ def experiment(
     check_ranges(load_config(preset, extra))  # fail fast on a bad preset/override or an out-of-range value
     if not Path(artifacts).is_dir():
         raise ConfigError(f"artifact directory {artifacts!r} does not exist; build one with `shift-label build`")
+    _precheck_experiment(name, artifacts, preset, extra, seed_list, rows)
     log = lambda s: err.print(s, highlight=False, markup=False)  # noqa: E731
     if name == "all":
         if rows:
@@ -380,20 +477,50 @@ def experiment(
     sys.stdout.write(table.read_text())
 
 
+def _precheck_experiment(name: str, artifacts: str, preset: str, extra: list[str], seeds: list[int],
+                         rows: str | None) -> None:
+    """Every run of the experiment gets a config in range and a training set it can train on (a
+    fraction that leaves one sample, an unknown backbone in a row's overrides): refused before
+    OUT/NAME/ is created."""
+    from model.experiments import EXPERIMENTS, PROTOCOLS
+    from model.train import check_ranges, check_train_size, open_artifacts
+
+    wanted = rows.split(",") if rows else None
+    checked: set[tuple[str, ...]] = set()
+    for exp in (EXPERIMENTS if name == "all" else (name,)):
+        protocol = PROTOCOLS.get(exp)
+        if protocol is None:
+            return  # run_experiment names the valid experiments
+        for row in protocol.rows:
+            if wanted is not None and not (row.slug in wanted or row.model in wanted or row.run_slug in wanted):
+                continue
+            sets = (*extra, *row.overrides, f"model.name={row.model}", f"run.seed={seeds[0]}",
+                    f"data.artifacts={artifacts}")
+            if sets in checked or row.model not in MODELS:
+                continue
+            checked.add(sets)
+            cfg = check_ranges(load_config(preset, list(sets)))
+            if not checked - {sets}:
+                open_artifacts(cfg)  # once: the artifacts are valid (check_train_size reads them)
+            check_train_size(cfg)
+
+
 @app.command()
 @_guard
 def export(
     run_dir: Path = typer.Argument(..., help="A run directory of `shift-train run` / `stage2`."),
     fmt: str = typer.Option("nuscenes", "--format", help="nuscenes: the devkit's prediction-challenge JSON "
                             "(global frame, top-k modes with probabilities)."),
-    out: Path = typer.Option(None, "--out", "-o", help="File to write (default RUN_DIR/eval/nuscenes_<role>.json)."),
+    out: Path = typer.Option(None, "--out", "-o", help="File to write (default RUN_DIR/eval/nuscenes_<role>.json).",
+                             parser=_nonempty_path("--out", "the file to write (or leave --out out for the default)")),
     role: str = typer.Option("test", "--role", help="train | val | test."),
     top_k: int = typer.Option(10, "--top-k", help="Modes per prediction, 1..25 (the devkit's limit); the "
                               "devkit's OffRoadRate counts every mode.", callback=_at_least(1, "--top-k")),
-    artifacts: str = typer.Option(None, "--artifacts", "-a", help="Use another artifact dir (same anchors)."),
+    artifacts: str = typer.Option(None, "--artifacts", "-a", help="Use another artifact dir (same anchors).",
+                                  parser=_nonempty("--artifacts", _ARTIFACTS_WHAT)),
     device: str = DeviceOpt,
     eval_seed: int = typer.Option(0, "--seed", help="Seed of the Monte-Carlo passes (as `evaluate --seed`).",
-                                  callback=_at_least(0, "--seed")),
+                                  callback=_seed_check("--seed")),
     quiet: bool = QuietOpt,
 ) -> None:
     """Write a run's predictions for the nuScenes prediction challenge (the devkit's JSON); score them with

@@ -38,6 +38,10 @@ __all__ = [
 ]
 
 
+#: The largest seed (run.seed, --seed, --eval-seed, --seeds): numpy's seed range.
+MAX_SEED = 2**32 - 1
+
+
 class ConfigError(ValueError):
     """A preset, an override or a value is wrong; the message names it and the fix."""
 

@@ -113,7 +113,17 @@ def load_run_config(run_dir: Path) -> Config:
     if not path.exists():
         raise TrainingError(f"{run_dir} is not a run directory (no config.json); "
                             "pass the --out folder of `shift-train run`")
-    return config_from_dict(json.loads(path.read_text()))
+    from model.runtime import first_line
+
+    fix = (f"{path} is the resolved config `shift-train` writes beside a run: restore it, or re-train into a new "
+           "--out")
+    try:
+        d = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise TrainingError(f"{path} is not valid JSON ({type(e).__name__}: {first_line(e)}); {fix}") from None
+    if not isinstance(d, dict):
+        raise TrainingError(f"{path} is not a JSON object (it holds a {type(d).__name__}); {fix}")
+    return config_from_dict(d)
 
 
 # ----------------------------------------------------------------------------- seeded passes

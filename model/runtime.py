@@ -159,16 +159,29 @@ def _reason(path: Path, e: BaseException) -> str:
             blocker = next((q for q in path.parents if q.exists() and not q.is_dir()), None)
             if blocker is not None:
                 why = f"{blocker} is a file, not a folder"
+    elif isinstance(e.__context__, OSError):  # torch.save: the file object's write raised (disk full)
+        why = os_reason(e.__context__)
     else:  # torch: "[enforce fail at ...] ...\nPytorchStreamWriter failed writing file ...: file write failed"
         lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
         why = next((ln for ln in lines if "write" in ln.lower()), lines[0] if lines else type(e).__name__)
     try:
         free = shutil.disk_usage(next(p for p in (path.parent, *path.parents) if p.exists())).free
-        if free < 64 << 20 and "space" not in why:
+        if (free < 64 << 20 or "space" in why or _torch_write_failure(e)) and "MiB free" not in why:
             why += f"; the disk has {free / 2**20:.1f} MiB free"
     except (OSError, StopIteration):
         pass
     return why
+
+
+def _torch_write_failure(e: BaseException) -> bool:
+    """A RuntimeError of ``torch.save`` that means the file could not be written: its file object
+    raised an OSError (disk full: ``[enforce fail at inline_container.cc:...] unexpected pos``),
+    or torch's stream writer failed (``PytorchStreamWriter failed writing file``)."""
+    if not isinstance(e, RuntimeError):
+        return False
+    text = str(e).lower()
+    return (isinstance(e.__context__, OSError) or isinstance(e.__cause__, OSError) or "write" in text
+            or "unexpected pos" in text or "pytorchstreamwriter" in text)
 
 
 def write_error(path: Path, e: BaseException) -> WriteError:
@@ -235,7 +248,7 @@ def _atomic_write(path: Path, write: Callable[[Any], None]) -> None:
         tmp = None
         _fsync_dir(path.parent)
     except (OSError, RuntimeError) as e:  # torch.save reports a failed write as RuntimeError
-        if isinstance(e, OSError) or "write" in str(e).lower():
+        if isinstance(e, OSError) or _torch_write_failure(e):
             raise write_error(path, e) from None
         raise
     finally:

@@ -58,7 +58,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from model.api import Batch, ModelOutput
 from model.checkpoint import checkpoint_meta
-from model.config import Config, ConfigError, StageConfig, config_hash, dump_toml
+from model.config import MAX_SEED, Config, ConfigError, StageConfig, config_hash, dump_toml
 from model.runtime import (
     DistInfo,
     atomic_save,
@@ -100,15 +100,24 @@ class TrainingInterrupted(KeyboardInterrupt):
     """Ctrl-C during training; the message says what was kept and how to resume."""
 
 
+#: The task name of stage 2 (what its checkpoints' ``meta.task`` says).
+POSTERIOR_TASK = "posterior"
+
+
 # ----------------------------------------------------------------------------- input checks
 
 def _bad(key: str, want: str, value: Any) -> ConfigError:
     return ConfigError(f"{key} must be {want}, got {value!r}: fix the preset or the --set {key}=... override")
 
 
+#: The largest value of any other integer setting (torch takes them as C ints).
+MAX_INT = 2**31 - 1
+#: Where a registry or a fixed vocabulary names the valid values (checked beside the ranges).
+_ROLES = ("train", "val", "test")
+
 #: (section, key) -> (test, what it must be). Integers are checked as ints, floats must be finite.
 _RANGES: dict[tuple[str, str], tuple[Callable[[Any], bool], str]] = {
-    ("run", "seed"): (lambda v: v >= 0, ">= 0"),
+    ("run", "seed"): (lambda v: 0 <= v <= MAX_SEED, f"in [0, {MAX_SEED}] (2**32 - 1)"),
     ("run", "threads"): (lambda v: v >= 0, ">= 0 (0 = torch's default)"),
     ("data", "fraction"): (lambda v: 0.0 < v <= 1.0, "in (0, 1]"),
     ("data", "batch_size"): (lambda v: v >= 1, ">= 1"),
@@ -157,6 +166,22 @@ def check_ranges(cfg: Config) -> Config:
         v = getattr(obj, key)
         if isinstance(v, float) and not math.isfinite(v) or not test(v):
             raise _bad(f"{sec}.{key}", want, v)
+    for sec in ("run", "data", "model", "stage1", "stage2", "eval"):  # huge integers: C int overflows
+        for key, v in vars(getattr(cfg, sec)).items():
+            if isinstance(v, int) and not isinstance(v, bool) and (sec, key) != ("run", "seed") and abs(v) > MAX_INT:
+                raise _bad(f"{sec}.{key}", f"at most {MAX_INT} (2**31 - 1)", v)
+    for stage in ("stage1", "stage2"):  # BatchNorm cannot train on a batch of one sample
+        if stage == "stage1" and not cfg.model.uses_prior:
+            continue
+        if cfg.batch_size(stage) == 1:
+            key = f"{stage}.batch_size" if getattr(cfg, stage).batch_size > 0 else "data.batch_size"
+            raise _bad(key, ">= 2 (BatchNorm cannot train on a batch of one sample)", 1)
+    from model.backbones import list_backbones  # a registry: the names registered
+
+    if cfg.model.backbone not in list_backbones():
+        raise _bad("model.backbone", f"one of {', '.join(list_backbones())}", cfg.model.backbone)
+    if cfg.eval.role not in _ROLES:
+        raise _bad("eval.role", f"one of {', '.join(_ROLES)}", cfg.eval.role)
     for frac, lr in cfg.stage2.lr_by_fraction.items():
         try:
             ok = 0.0 < float(frac) <= 1.0
@@ -167,6 +192,33 @@ def check_ranges(cfg: Config) -> Config:
         if not (math.isfinite(lr) and lr > 0):
             raise _bad(f"stage2.lr_by_fraction.{frac}", "> 0", lr)
     return cfg
+
+
+def check_train_size(cfg: Config) -> int:
+    """The number of training samples (the train role of ``cfg.data.train_city``, after
+    ``data.fraction``, as :func:`make_dataset` selects them); fewer than 2 per process is one
+    :class:`TrainingError` line (BatchNorm cannot train on one sample), before anything is written."""
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    from model.data.schema import SAMPLES_NAME
+
+    path = Path(cfg.data.artifacts) / SAMPLES_NAME
+    t = pq.read_table(path, columns=["role", "city", "location"])
+    mask = pc.equal(t["role"], "train")
+    city = cfg.data.train_city
+    if city:
+        mask = pc.and_(mask, pc.or_(pc.equal(t["city"], city), pc.equal(t["location"], city)))
+    total = int(pc.sum(mask).as_py() or 0)
+    n = max(1, int(round(cfg.data.fraction * total))) if total and cfg.data.fraction < 1.0 else total
+    world = max(1, int(os.environ.get("WORLD_SIZE", "1") or 1))
+    if total and -(-n // world) < 2:
+        where = f"train samples{f' in {city}' if city else ''} of {path.parent}"
+        raise TrainingError(
+            f"data.fraction={cfg.data.fraction} leaves {n} of the {total} {where}"
+            f"{f' ({world} processes)' if world > 1 else ''}: training needs at least 2 per process "
+            "(BatchNorm); raise data.fraction or build a larger dataset")
+    return n
 
 
 def check_out_dir(path: Path) -> None:
@@ -308,7 +360,13 @@ def train_loader(ctx: Context, ds, batch_size: int) -> tuple[DataLoader, Distrib
     """Shuffled loader whose order depends only on (seed, epoch): `sampler.set_epoch(e)`."""
     sampler = DistributedSampler(ds, num_replicas=ctx.dist.world_size, rank=ctx.dist.rank,
                                  shuffle=True, seed=ctx.cfg.run.seed, drop_last=False)
-    drop_last = len(ds) // ctx.dist.world_size > batch_size  # a lone 1-sample batch breaks BN
+    per_rank = len(sampler)  # this rank's share (the sampler pads it to ceil(N / world_size))
+    if per_rank < 2:
+        raise TrainingError(f"{len(ds)} training sample(s) ({per_rank} per process): training needs at least 2 "
+                            "(BatchNorm); raise data.fraction or build a larger dataset")
+    # a lone 1-sample batch breaks BN: with more samples than a batch the partial last batch is
+    # dropped; with fewer, the one batch holds them all (>= 2)
+    drop_last = per_rank > batch_size
     loader = DataLoader(ds, batch_size=batch_size, sampler=sampler, drop_last=drop_last,
                         num_workers=ctx.cfg.data.num_workers, collate_fn=_as_batch,
                         pin_memory=ctx.device.type == "cuda",
@@ -641,6 +699,7 @@ class _progress:
     def __enter__(self):
         if not self.enabled:
             return lambda **kw: None
+        from rich.console import Console
         from rich.progress import (
             BarColumn,
             MofNCompleteColumn,
@@ -651,7 +710,7 @@ class _progress:
 
         self._p = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                            TextColumn("loss {task.fields[loss]:.4f}"), TimeElapsedColumn(),
-                           transient=True)
+                           transient=True, console=Console(stderr=True))  # stdout: results only
         self._p.__enter__()
         self._t = self._p.add_task(self.desc, total=self.total, loss=float("nan"))
 
@@ -795,8 +854,9 @@ def run_stage1(cfg: Config, out_dir: Path, *, resume: bool = False,
     ctx = Context.create(cfg)
     seed_everything(cfg.run.seed, cfg.run.deterministic)
     manifest = open_artifacts(cfg)
+    check_train_size(cfg)
+    tasks = stage1_tasks(cfg, manifest)  # (an unknown rule set: refused before --out is created)
     check_out_dir(out_dir)
-    tasks = stage1_tasks(cfg, manifest)
     prior_dir = out_dir / "prior"
     identity = stage1_identity(cfg, manifest)
     if resume:
@@ -871,6 +931,7 @@ def run_stage2(cfg: Config, out_dir: Path, prior_path: Path | None = None, *,
     ctx = Context.create(cfg)
     seed_everything(cfg.run.seed + 1, cfg.run.deterministic)  # stage 2 draws its own streams
     manifest = open_artifacts(cfg)
+    check_train_size(cfg)
     check_out_dir(out_dir)
     if resume:  # before run.json is rewritten: a finished run of another config is not "done"
         check_resumable(out_dir, run_identity(cfg, manifest))
@@ -899,7 +960,7 @@ def run_stage2(cfg: Config, out_dir: Path, prior_path: Path | None = None, *,
     stage = cfg.stage2
     lr = stage.resolved_lr(cfg.data.fraction)
     stage_cfg = type(stage)(**{**stage.__dict__, "lr": lr})
-    return fit(ctx, model, Task("posterior", "multiclass", monitor="NLL"), stage_cfg,
+    return fit(ctx, model, Task(POSTERIOR_TASK, "multiclass", monitor="NLL"), stage_cfg,
                cfg.batch_size("stage2"), train_ds, val_ds, anchors, out_dir / "stage2",
                penalty=penalty, resume=resume,
                stop_at=stop_at, label=f"stage2 {cfg.model.name}")
@@ -919,6 +980,9 @@ def run_full(cfg: Config, out_dir: Path, *, resume: bool = False, prior_cache: P
     """Stage 1 (if the model uses a prior; cached by `stage1_key` under prior_cache) + stage 2."""
     check_ranges(cfg)
     manifest = open_artifacts(cfg)  # a bad artifact dir is refused before --out is touched
+    check_train_size(cfg)  # so is a training set of one sample
+    if cfg.model.uses_prior:
+        stage1_tasks(cfg, manifest)  # and rule sets the artifacts do not define
     check_out_dir(out_dir)
     prior_path = None
     if cfg.model.uses_prior:
@@ -936,8 +1000,40 @@ def load_trained(cfg: Config, run_dir: Path, device: torch.device, num_anchors: 
     if not ck.exists():
         raise TrainingError(f"{run_dir} holds no trained model ({ck} missing); run `shift-train run` first")
     state = load_checkpoint(ck, "cpu")
+    _check_posterior_meta(state, ck, cfg, num_anchors)
     _load_weights(model, state, ck)
     set_temperature(model, cfg.stage2.temperature)
     model.to(device)
     load_sn_state(model, state["sn"])
     return model.eval()
+
+
+def _check_posterior_meta(state: dict[str, Any], path: Path, cfg: Config, num_anchors: int) -> None:
+    """A checkpoint's ``meta`` (model.checkpoint) must describe a stage-2 model of these anchors:
+    another task (a stage-1 checkpoint put in its place), another K or other anchors is one
+    :class:`TrainingError` line naming the file. A checkpoint without ``meta`` (older) passes."""
+    import numpy as np
+
+    from model.checkpoint import anchors_sha256
+
+    meta = state.get("meta")
+    if not isinstance(meta, dict):
+        return
+    fix = f"it is not this run's stage-2 model: re-run `shift-train run` (or stage2) into {path.parent.parent}"
+    task = meta.get("task")
+    if task is not None and task != POSTERIOR_TASK:
+        raise TrainingError(f"{path} holds a checkpoint of task {task!r}, not the stage-2 {POSTERIOR_TASK!r}; {fix}")
+    k = meta.get("num_anchors")
+    if k is not None and k != num_anchors:
+        raise TrainingError(f"{path} was trained for K = {k} anchors but {cfg.data.artifacts} has K = {num_anchors}; "
+                            f"{fix}, or pass the artifacts it was trained on")
+    sha = meta.get("anchors_sha256")
+    anchors_path = Path(cfg.data.artifacts) / "anchors.npy"
+    if sha and anchors_path.is_file():
+        try:
+            have = anchors_sha256(np.load(anchors_path))
+        except (OSError, ValueError):
+            return  # unreadable anchors are the dataset's problem, reported where it is read
+        if have != sha:
+            raise TrainingError(f"{path} was trained on other anchors than {anchors_path} (anchors sha256 "
+                                f"{sha[:12]}... vs {have[:12]}...); {fix}, or pass the artifacts it was trained on")

@@ -11,8 +11,9 @@ before anything is read for training. What is checked, against ARTIFACTS.md (sch
   ``counts.label_rows`` where the manifest has them.
 * ``anchors.npy``: the ``.npy`` header only (float32 ``[K, 12, 2]``, K = manifest ``anchors.K``)
   and the file size; ``anchors.json`` (K, sha256) when present.
-* ``samples.parquet``: names and Arrow types of every documented column; no nulls in the
-  columns the model reads; ``sample_idx`` a permutation of ``0..N-1``; ``token`` unique;
+* ``samples.parquet``: names and Arrow types of every documented column; no nulls in any
+  documented column (the file, the column and the first bad row); no NaN in the state columns
+  (``velocity``, ``acceleration``, ``yaw_rate``: the build replaces NaN by 0.0); ``sample_idx`` a permutation of ``0..N-1``; ``token`` unique;
   ``role``/``split``/``city`` in their vocabularies; ``gt_class`` in ``[0, K)``; ``future``
   finite; every ``raster_file`` a shard that exists and every ``raster_row`` inside it.
 * raster shards (those samples.parquet names): the ``.npy`` header (uint8 ``[n, S, S, 3]`` with
@@ -60,6 +61,7 @@ from model.data.schema import (
     SAMPLE_TYPES,
     SAMPLES_NAME,
     SPLITS,
+    STATE_COLUMNS,
 )
 
 __all__ = ["ArtifactSummary", "validate_artifacts", "npy_header", "clear_cache"]
@@ -176,7 +178,10 @@ def _schema(fail: _Fail, path: Path) -> pa.Schema:
 def _no_nulls(fail: _Fail, path: Path, table: pa.Table) -> None:
     nulls = [c for c in table.column_names if table.column(c).null_count]
     if nulls:
-        raise fail(path, f"null values in column(s) {nulls}")
+        c = table.column(nulls[0])
+        first = pc.index(pc.is_null(c), True).as_py()
+        raise fail(path, f"null values in column(s) {nulls} (column {nulls[0]}: {c.null_count} null(s), first: row "
+                         f"{first}); the contract allows no nulls")
 
 
 def _np(col: pa.ChunkedArray | pa.Array) -> np.ndarray:
@@ -295,6 +300,14 @@ class _Validator:
         _check_schema(f, path, _schema(f, path), SAMPLE_TYPES)
         t = _read(f, path, list(REQUIRED_SAMPLE_COLUMNS))
         _no_nulls(f, path, t)
+        extra = [c for c in SAMPLE_TYPES if c not in REQUIRED_SAMPLE_COLUMNS]  # ARTIFACTS.md: no nulls anywhere
+        _no_nulls(f, path, _read(f, path, extra))
+        for col in STATE_COLUMNS:  # ARTIFACTS.md: NaN is replaced by 0.0 (state_nan_mask records it)
+            nan = pc.is_nan(t[col])
+            if pc.any(nan).as_py():
+                raise f(path, f"column {col} holds NaN in {pc.sum(nan).as_py()} row(s) (first: row "
+                              f"{pc.index(nan, True).as_py()}); the contract replaces NaN by 0.0 (state_nan_mask "
+                              "records it)")
         n = t.num_rows
         if n == 0:
             raise f(path, "has no rows")
