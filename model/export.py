@@ -39,14 +39,15 @@ def export_nuscenes(run_dir: str | Path, path: str | Path, *, role: str = "test"
                     device: str | None = None, progress=None) -> dict[str, Any]:
     """Write the run's predictions for ``role`` to ``path`` (JSON list, atomically); returns a
     summary (path, count, k, temperature, seed). ``progress(done, total)`` is called per batch."""
+    from model.config import ConfigError  # a bad flag: the CLI's one-line refusal
     from model.data.dataset import sample_columns
     from model.predictor import load_predictor
 
     if not 1 <= top_k <= MAX_MODES:
-        raise ValueError(f"--top-k must be in 1..{MAX_MODES} (the devkit's limit on modes), got {top_k}")
-    p = load_predictor(run_dir, device=device, artifacts=artifacts)
+        raise ConfigError(f"--top-k must be in 1..{MAX_MODES} (the devkit's limit on modes), got {top_k}")
+    p = load_predictor(run_dir, device=device, artifacts=artifacts, eval_seed=seed)
     if top_k > p.num_anchors:
-        raise ValueError(f"--top-k {top_k} is more than the run's {p.num_anchors} anchors")
+        raise ConfigError(f"--top-k {top_k} is more than the run's {p.num_anchors} anchors")
     ds = p.dataset(role, rules=())
     tokens = sample_columns(ds.root, ds.sample_idx, ("instance_token", "sample_token"))
     records: list[dict[str, Any]] = []

@@ -145,6 +145,8 @@ class Predictor:
 
         if not 1 <= top_k <= self.num_anchors:
             raise ValueError(f"top_k must be in 1..{self.num_anchors}, got {top_k}")
+        if len(batch) == 0:
+            raise ValueError("the batch is empty: pass at least one sample")
         b = batch.to(self.device)
         with seeded(seed, self.device):
             out = seeded_output(self.model, b, "multiclass", seed)
@@ -189,6 +191,8 @@ class Predictor:
         if state.shape != (image.shape[0], 3):
             raise ValueError(f"state must be [B, 3] = [{image.shape[0]}, 3], got {list(state.shape)}")
         b = image.shape[0]
+        if b == 0:
+            raise ValueError("image holds no sample: pass at least one")
         batch = Batch(image=torch.from_numpy(image).permute(0, 3, 1, 2).float().div_(255.0).contiguous(),
                       state=torch.from_numpy(state), future=torch.zeros(b, self.anchors.shape[1], 2),
                       gt_class=torch.zeros(b, dtype=torch.int64),
@@ -210,21 +214,22 @@ class Predictor:
         return self.predict(batch, seed=seed, top_k=top_k, pose=pose)
 
 
-def _recorded_temperature(run_dir: Path, seed: int) -> float | None:
-    """The temperature of the run's own evaluation with ``seed``, if it was evaluated so."""
+def _recorded_temperature(run_dir: Path, seed: int | None) -> float | None:
+    """The temperature of the run's own evaluation (with ``seed``; None: whatever its seed), if
+    it was evaluated so."""
     path = run_dir / "eval" / "metrics.json"
     try:
         m = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
     t = m.get("posthoc_temperature") if isinstance(m, dict) else None
-    if isinstance(t, (int, float)) and m.get("eval_seed") == seed and math.isfinite(t) and t > 0:
+    if isinstance(t, (int, float)) and (seed is None or m.get("eval_seed") == seed) and math.isfinite(t) and t > 0:
         return float(t)
     return None
 
 
 def load_predictor(run_dir: str | Path, *, device: str | None = None, artifacts: str | Path | None = None,
-                   temperature: float | None = None, eval_seed: int = 0) -> Predictor:
+                   temperature: float | None = None, eval_seed: int | None = None) -> Predictor:
     """The selected (best) model of a run directory, calibrated as its evaluation is.
 
     Args:
@@ -232,16 +237,17 @@ def load_predictor(run_dir: str | Path, *, device: str | None = None, artifacts:
         device: ``auto`` | ``cpu`` | ``cuda[:N]`` (default: the run's ``run.device``).
         artifacts: the dataset directory, when it moved since training (same anchors).
         temperature: a temperature to apply instead of the run's (1.0 = raw probabilities).
-        eval_seed: the evaluation seed whose fitted temperature is used (default 0, as
-            ``shift-train evaluate``).
+        eval_seed: the evaluation seed whose fitted temperature is used; None (default): the
+            temperature of the run's own evaluation (``eval/metrics.json``, whatever its seed), else
+            fitted on validation with seed 0, as ``shift-train evaluate`` would.
 
     Raises the same one-line errors as the CLI (``TrainingError``, ``ArtifactError``,
     ``ConfigError``) for a missing run, checkpoint or dataset.
     """
-    from model.checkpoint import anchors_sha256, read_checkpoint_meta
+    from model.checkpoint import read_checkpoint_meta
     from model.evaluate import load_run_config, validation_log_probs
     from model.runtime import DistInfo, resolve_device
-    from model.train import Context, TrainingError, load_trained, open_artifacts
+    from model.train import Context, load_trained, open_artifacts
 
     run_dir = Path(run_dir)
     cfg = load_run_config(run_dir)
@@ -252,12 +258,9 @@ def load_predictor(run_dir: str | Path, *, device: str | None = None, artifacts:
     manifest = open_artifacts(cfg)
     dev = resolve_device(cfg.run.device)
     anchors = torch.from_numpy(np.load(Path(cfg.data.artifacts) / "anchors.npy")).float()
-    meta = read_checkpoint_meta(run_dir / "stage2" / "best.pt") if (run_dir / "stage2" / "best.pt").is_file() else None
-    if meta is not None and meta.get("anchors_sha256") != anchors_sha256(anchors):
-        raise TrainingError(f"{cfg.data.artifacts} holds other anchors than the model of {run_dir} was trained on "
-                            f"(sha256 {anchors_sha256(anchors)[:12]} vs {str(meta.get('anchors_sha256'))[:12]}, "
-                            f"dataset {meta.get('dataset_id')}): pass that dataset as artifacts=")
+    # a corrupt checkpoint, another task's, or one trained on other anchors: one TrainingError line
     model = load_trained(cfg, run_dir, dev, int(anchors.shape[0]))
+    meta = read_checkpoint_meta(run_dir / "stage2" / "best.pt")
     if temperature is not None:
         t, source = float(temperature), "given"
         if not (math.isfinite(t) and t > 0):
@@ -270,6 +273,7 @@ def load_predictor(run_dir: str | Path, *, device: str | None = None, artifacts:
         from model.calibration import fit_temperature
 
         ctx = Context(cfg, dev, DistInfo(), None, False)
-        t, source = fit_temperature(*validation_log_probs(ctx, model, cfg, eval_seed)), "fitted on val"
+        t = fit_temperature(*validation_log_probs(ctx, model, cfg, 0 if eval_seed is None else eval_seed))
+        source = "fitted on val"
     rules = [r["id"] for r in manifest.get("rules", [])]
     return Predictor(model, cfg, anchors, rules, t, source, dev, run_dir, manifest=manifest, meta=meta)

@@ -374,8 +374,17 @@ class ArtifactDataset(Dataset):
 
     def batch(self, rows: Sequence[int] | np.ndarray) -> Batch:
         """The :class:`model.api.Batch` of these rows (positions 0..len-1 of this dataset, not
-        ``sample_idx``; ``position_of`` maps one to the other)."""
-        return self.__getitems__(np.asarray(rows, dtype=np.int64).reshape(-1))
+        ``sample_idx``; ``position_of`` maps one to the other). Rows must be integers in range
+        (no negative indexing, no floats or booleans): anything else is a ValueError."""
+        ix = np.asarray(rows).reshape(-1)
+        if ix.size == 0:
+            raise ValueError("no rows given: pass at least one row of the dataset")
+        if ix.dtype.kind not in "iu":
+            raise ValueError(f"rows must be integers (positions 0..{len(self) - 1}), got {ix.dtype}")
+        if ix.min() < 0 or ix.max() >= len(self):
+            raise ValueError(f"rows must be in 0..{len(self) - 1} (the {self.role} role has {len(self)} samples), "
+                             f"got {int(ix.min())}..{int(ix.max())}")
+        return self.__getitems__(ix.astype(np.int64))
 
     def position_of(self, sample_idx: Sequence[int] | np.ndarray) -> np.ndarray:
         """Rows of this dataset holding these ``sample_idx``; a KeyError names any it lacks."""

@@ -143,7 +143,7 @@ def test_other_anchors_are_refused_in_one_line(run, tmp_path):
     aj = json.loads((other / "anchors.json").read_text())
     aj["sha256"] = m["anchors"]["sha256"]
     (other / "anchors.json").write_text(json.dumps(aj))
-    with pytest.raises(TrainingError, match="other anchors than the model"):
+    with pytest.raises(TrainingError, match="other anchors than"):
         load_predictor(out, artifacts=other)
 
 
@@ -155,3 +155,31 @@ def test_bad_arguments(run):
         p.predict(p.dataset("test").batch([0]), top_k=0)
     with pytest.raises(ValueError, match="temperature"):
         load_predictor(out, temperature=0.0)
+
+
+def test_rows_must_be_integers_in_range(run):
+    out, _, _ = run
+    p = load_predictor(out)
+    ds = p.dataset("test")
+    for rows, why in (([], "no rows"), ([1.5], "integers"), ([True, False], "integers"), ([-1], "must be in"),
+                      ([len(ds)], "must be in")):
+        with pytest.raises(ValueError, match=why):
+            p.predict_dataset(ds, rows)
+    with pytest.raises(ValueError, match="no sample"):
+        p.predict_arrays(np.zeros((0, 16, 16, 3), np.uint8), np.zeros((0, 3), np.float32))
+
+
+def test_the_temperature_of_an_evaluation_with_another_seed(run, tmp_path):
+    """A run evaluated with --seed 3: the predictor takes that evaluation's temperature by default,
+    and eval_seed=0 fits the seed-0 one (what `evaluate --seed 0` would)."""
+    import shutil
+
+    out, _, metrics = run
+    copy = tmp_path / "run3"
+    shutil.copytree(out, copy)
+    m3 = evaluate_run(copy, n_qualitative=0, seed=3)
+    p = load_predictor(copy)
+    assert p.temperature == m3["posthoc_temperature"] and p.temperature_source == "eval/metrics.json"
+    p0 = load_predictor(copy, eval_seed=0)
+    assert p0.temperature_source == "fitted on val"
+    assert p0.temperature == pytest.approx(metrics["posthoc_temperature"], rel=1e-6)

@@ -76,3 +76,31 @@ def test_bad_predictions_are_one_line(mini_world, tmp_path):
         assert res.exit_code == 2, res.output
         lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
         assert len(lines) == 1 and lines[0].startswith("error:") and want in lines[0], res.stderr
+
+
+def test_records_the_devkit_would_misread_are_refused(exported, mini_world, tmp_path):
+    """Shapes other than [modes, 12, 2], NaN, and a repeated record: the devkit would broadcast,
+    sort NaN arbitrarily or count the sample twice."""
+    _, _, path = exported
+    good = json.loads(Path(path).read_text())
+    r0 = good[0]
+    cases = {
+        "of shape [12, 1]": [{**r0, "prediction": [[[x[0]] for x in m] for m in r0["prediction"]]}],
+        "of shape [6, 2]": [{**r0, "prediction": [m[:6] for m in r0["prediction"]]}],
+        "non-finite": [{**r0, "probabilities": [float("nan")] * len(r0["probabilities"])}],
+        "repeats": [r0, r0],
+    }
+    for want, records in cases.items():
+        f = tmp_path / "p.json"
+        f.write_text(json.dumps(records).replace("NaN", "NaN"))
+        res = CliRunner().invoke(label_app, ["devkit-eval", "--predictions", str(f), "--dataroot", str(mini_world),
+                                             "--version", "v1.0-mini", "--no-offroad"])
+        assert res.exit_code == 2, (want, res.output)
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and want in lines[0], (want, res.stderr)
+
+
+def test_export_refuses_too_many_modes_in_one_line(exported):
+    run, _, _ = exported
+    res = CliRunner().invoke(train_app, ["export", str(run), "--top-k", "26", "--quiet"])
+    assert res.exit_code == 2 and "--top-k must be in 1..25" in res.stderr and "Traceback" not in res.output
