@@ -31,15 +31,15 @@ def build(
     rules_dir: Path = typer.Option(None, "--rules-dir", help="Directory of approved rules (default: $SHIFT_WORKSPACE/rules, else ./rules when it exists, else the shipped rules)."),
     raster: str = typer.Option("cpu", "--raster", help="Raster preset: paper (480 px, 0.1 m/px), cpu (96 px, 0.5 m/px) or test (32 px, 1.5 m/px); all cover 39 m ahead, 9 behind, 24 each side."),
     renderer: str = typer.Option("fast", "--renderer", help="Who draws the rasters: fast (our re-implementation, pixel-identical to the devkit on the tested samples, ~10x faster) or devkit (its InputRepresentation). Part of the dataset hash."),
-    anchors_k: int = typer.Option(415, "--anchors-k", help="Number of anchors K of the CoverNet set cover (epsilon is bisected to give exactly K)."),
+    anchors_k: int = typer.Option(415, "--anchors-k", max=100_000, help="Number of anchors K of the CoverNet set cover (epsilon is bisected to give exactly K)."),
     standstill_anchor: bool = typer.Option(True, "--standstill-anchor/--no-standstill-anchor", help="Pin the zero (standstill) trajectory as anchor 0 of the set cover (see pipeline/labelling/anchors.py)."),
     anchors_pkl: Path = typer.Option(None, "--anchors-pkl", help="Use an official CoverNet set (e.g. epsilon_4.pkl) instead of the set cover."),
     workers: int = typer.Option(None, "--workers", help="Dask LocalCluster workers (default: one per core); 0 runs in-process, serially."),
     scheduler: str = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler, e.g. tcp://host:8786 (paths must be shared)."),
     scheduler_file: Path = typer.Option(None, "--scheduler-file", help="Or the JSON file an existing Dask scheduler wrote (`dask scheduler --scheduler-file F`; paths must be shared)."),
     seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of the mini val-scene draw and the set-cover subsample."),
-    chunk_size: int = typer.Option(64, "--chunk-size", help="Samples per Dask task (and per raster shard / labels part)."),
-    limit: int = typer.Option(None, "--limit", help="Only N prediction tokens of each split, evenly strided over its scenes (quick builds)."),
+    chunk_size: int = typer.Option(64, "--chunk-size", max=1_000_000, help="Samples per Dask task (and per raster shard / labels part)."),
+    limit: int = typer.Option(None, "--limit", max=2**31 - 1, help="Only N prediction tokens of each split, evenly strided over its scenes (quick builds)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
     max_rule_failures: float = typer.Option(0.01, "--max-rule-failures", min=0.0, max=1.0, help="Stop before publishing the dataset when a rule fails (raises, times out, returns a wrong mask) on more than this fraction of the samples."),
 ) -> None:
@@ -67,7 +67,7 @@ def build(
             version=version,
             out=str(out),
             rules_dir=str(rules_dir if rules_dir is not None else default_rules_dir()),
-            rules=tuple(r.strip() for r in rules.split(",") if r.strip()) if rules else None,
+            rules=_rule_ids(rules),
             raster=raster,
             renderer=renderer,
             anchors_k=anchors_k,
@@ -113,6 +113,18 @@ def build(
         highlight=False,
     )
     typer.echo(str(result.dataset_dir))
+
+
+def _rule_ids(rules: str | None) -> tuple[str, ...] | None:
+    """``--rules a,b`` as ids; None (every approved rule) when the flag is absent. A flag given with
+    no id in it (``--rules ''``, ``--rules ,,``) is a mistake, not "every rule"."""
+    if rules is None:
+        return None
+    ids = tuple(r.strip() for r in rules.split(",") if r.strip())
+    if not ids:
+        _fail(f"--rules {rules!r} names no rule: pass comma-separated rule ids (e.g. --rules red_light,drivable_area) "
+              "or leave the flag out for every approved rule")
+    return ids
 
 
 def stats(

@@ -143,7 +143,7 @@ def generate(
     dataroot: Path | None = DatarootOpt,
     version: str = VersionOpt,
     host: str | None = HostOpt,
-    timeout: float = typer.Option(600.0, "--timeout", min=1.0, help="Whole-request deadline for the LLM, in seconds (connect, first byte and the full streamed reply together)."),
+    timeout: float = typer.Option(600.0, "--timeout", min=1.0, max=86400.0, help="Whole-request deadline for the LLM, in seconds (connect, first byte and the full streamed reply together)."),
     embedder: str = EmbedderOpt,
     embed_model: str = typer.Option("nomic-embed-text", "--embed-model", help="Ollama embedding model (with --embedder ollama/auto)."),
     temperature: float = typer.Option(0.2, "--temperature", min=0.0, max=2.0, help="Sampling temperature (low: conservative code)."),

@@ -129,3 +129,12 @@ def test_world_never_replaces_a_dataset_and_caps_workers(mini_artifacts, tmp_pat
     _err_line(runner.invoke(label_app, ["world", "--out", str(tmp_path / "w"), "--workers", "99999999999"]), 2,
               "--workers")
     assert not (tmp_path / "w").exists()
+
+
+@pytest.mark.parametrize("rules", ["", ",,"])
+def test_a_rules_flag_naming_no_rule_is_refused(rules, mini_world, tmp_path):
+    """`--rules ''` once built with every rule, as if the flag were absent."""
+    res = runner.invoke(label_app, ["build", "--dataroot", str(mini_world), "--version", "v1.0-mini", "--out",
+                                    str(tmp_path / "o"), "--rules", rules, "--quiet"])
+    _err_line(res, 2, "--rules", "names no rule")
+    assert not (tmp_path / "o").exists()

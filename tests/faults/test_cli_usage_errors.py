@@ -22,6 +22,9 @@ CASES = [
     (label_app, ["stats"], "--artifacts"),
     (label_app, ["bogus"], "bogus"),
     (rules_app, ["generate", "a rule", "--seed", "-3"], "--seed"),
+    (rules_app, ["generate", "a rule", "--timeout", "inf"], "--timeout"),  # was an OverflowError in a wait
+    (label_app, ["build", "--chunk-size", "99999999999999999999999"], "--chunk-size"),
+    (label_app, ["world", "--seed", str(2**32)], "--seed"),
     (rules_app, ["index", "--k", "zero"], "--k"),
     (rules_app, ["review", "--nope"], "--nope"),
     (train_app, ["experiment", "full", "--jobs", "abc"], "--jobs"),
