@@ -109,7 +109,10 @@ def test_help_and_usage_errors_restore_ctrl_c(argv):
     code = ("import signal, sys; from model.cli import app\n"
             f"try:\n    app({argv!r})\nexcept SystemExit:\n    pass\n"
             "print('RESTORED' if signal.getsignal(signal.SIGINT) is signal.default_int_handler else 'HELD')")
-    p = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=ENV, capture_output=True, text=True, timeout=120)
+    # SIGINT at its default in the child, so Python installs its handler there even where the
+    # suite itself runs with SIGINT ignored (a background job: `... &`)
+    p = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=ENV, capture_output=True, text=True, timeout=120,
+                       preexec_fn=sigint_default)
     assert p.stdout.strip().splitlines()[-1] == "RESTORED", p.stdout + p.stderr
 
 
