@@ -277,8 +277,12 @@ def review(
         _fail(err, "--sha256 goes with --approve", 2)
     try:
         if list_:
-            for c in store.list(None if all_ else REVIEWABLE):
+            listed = store.list(None if all_ else REVIEWABLE)
+            for c in listed:
                 typer.echo(f"{escape_text(c.id)}\t{escape_text(c.status)}\t{escape_text(c.rule_text, 2000)}")
+            if not listed:  # stdout stays empty (a script reads the list); a person reads this
+                err.print(f"no {'' if all_ else 'reviewable '}candidates in {ws.candidates_dir}"
+                          + ("" if all_ else " (--all lists every status)"), markup=False)
             return
         if (approve_ or reject_ or recheck_) and not candidate_id:
             _fail(err, "name the candidate: shift-rules review <id> --approve (ids: --list)", 2)

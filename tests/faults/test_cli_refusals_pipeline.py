@@ -138,3 +138,11 @@ def test_a_rules_flag_naming_no_rule_is_refused(rules, mini_world, tmp_path):
                                     str(tmp_path / "o"), "--rules", rules, "--quiet"])
     _err_line(res, 2, "--rules", "names no rule")
     assert not (tmp_path / "o").exists()
+
+
+def test_an_empty_candidate_list_says_so_on_stderr_only(tmp_path):
+    """`review --list` prints one TSV line per candidate (scripts read stdout); with none, a person
+    is told on stderr instead of seeing nothing."""
+    res = runner.invoke(rules_app, ["review", "--list", "-w", str(tmp_path)])
+    assert res.exit_code == 0 and res.stdout == ""
+    assert "no reviewable candidates" in res.stderr
