@@ -10,12 +10,10 @@ import torch
 
 from model.calibration import apply_group_temperatures, fit_group_temperatures
 from model.calibration_breakdown import motion_state, velocities
-from model.config import load_config
 from model.evaluate import read_per_sample, validation_pass
 from model.stats import ece
-from model.train import run_full
 
-from .train.helpers import TINY
+from .train.helpers import train_tiny_shift
 
 
 @pytest.fixture(scope="module")
@@ -23,10 +21,8 @@ def evaluated(tiny_artifacts, tmp_path_factory):
     from model.evaluate import evaluate_run
 
     run = tmp_path_factory.mktemp("motion-t")
-    cfg = load_config("cpu-small", [*TINY, f"data.artifacts={tiny_artifacts}", "model.name=shift",
-                                    "stage2.epochs=1", "eval.n_qualitative=0", "eval.calibrate=temperature"])
-    run_full(cfg, run)
-    return run, cfg, evaluate_run(run, n_qualitative=0)
+    train_tiny_shift(tiny_artifacts, run)
+    return run, None, evaluate_run(run, n_qualitative=0)
 
 
 def test_the_motion_temperatures_are_fitted_on_validation(evaluated, tiny_artifacts):

@@ -12,13 +12,12 @@ import torch
 
 from model import load_predictor
 from model.checkpoint import read_checkpoint_meta
-from model.config import load_config
 from model.evaluate import evaluate_run, read_per_sample
 from model.predictor import agent_to_global
-from model.train import TrainingError, run_full
+from model.train import TrainingError
 from tests.fixtures.tiny_artifacts import write_tiny_artifacts
 
-from .train.helpers import TINY
+from .train.helpers import train_tiny_shift
 
 
 @pytest.fixture(scope="module")
@@ -26,9 +25,7 @@ def run(tiny_artifacts, tmp_path_factory):
     """A tiny SHIFT run (HetSNGP: MC noise at evaluation) with the post-hoc temperature, and the
     predictor loaded before the run was evaluated (it fits the temperature itself)."""
     out = tmp_path_factory.mktemp("pred-run")
-    cfg = load_config("cpu-small", [*TINY, f"data.artifacts={tiny_artifacts}", "model.name=shift",
-                                    "stage2.epochs=1", "eval.n_qualitative=0", "eval.calibrate=temperature"])
-    run_full(cfg, out)
+    train_tiny_shift(tiny_artifacts, out)
     before = load_predictor(out)
     metrics = evaluate_run(out, n_qualitative=0)
     return out, before, metrics

@@ -11,11 +11,9 @@ import pytest
 from typer.testing import CliRunner
 
 from model.cli import app as train_app
-from model.config import load_config
 from model.evaluate import evaluate_run
-from model.train import run_full
 from pipeline.cli.label import app as label_app
-from tests.model.train.helpers import TINY
+from tests.model.train.helpers import train_tiny_shift
 
 # ours (metrics.json) -> the devkit's (flattened name@k); ADE/FDE in metres, miss rate a share
 SAME = {"minADE_1": "MinADEK@1", "minADE_5": "MinADEK@5", "minFDE_1": "MinFDEK@1", "minFDE_5": "MinFDEK@5",
@@ -25,9 +23,7 @@ SAME = {"minADE_1": "MinADEK@1", "minADE_5": "MinADEK@5", "minFDE_1": "MinFDEK@1
 @pytest.fixture(scope="module")
 def exported(mini_artifacts, tmp_path_factory):
     run = tmp_path_factory.mktemp("devkit-run")
-    cfg = load_config("cpu-small", [*TINY, f"data.artifacts={mini_artifacts}", "model.name=shift",
-                                    "stage2.epochs=1", "eval.n_qualitative=0", "eval.calibrate=temperature"])
-    run_full(cfg, run)
+    train_tiny_shift(mini_artifacts, run)
     metrics = evaluate_run(run, n_qualitative=0)
     res = CliRunner().invoke(train_app, ["export", str(run), "--top-k", "10", "--quiet"])
     assert res.exit_code == 0, res.output

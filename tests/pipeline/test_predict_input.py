@@ -12,18 +12,14 @@ import pytest
 import torch
 
 from model import load_predictor
-from model.config import load_config
-from model.train import run_full
 from pipeline.predict_input import PredictionInputError, prediction_input
-from tests.model.train.helpers import TINY
+from tests.model.train.helpers import train_tiny_shift
 
 
 @pytest.fixture(scope="module")
 def predictor(mini_artifacts, tmp_path_factory):
     run = tmp_path_factory.mktemp("predict-input-run")
-    cfg = load_config("smoke", [*TINY, f"data.artifacts={mini_artifacts}", "model.name=shift", "stage2.epochs=1",
-                                "eval.calibrate=none"])
-    run_full(cfg, run)
+    train_tiny_shift(mini_artifacts, run, "eval.calibrate=none", preset="smoke")
     return load_predictor(run)
 
 

@@ -6,3 +6,15 @@ TINY = [
     "data.eval_batch_size=16", "stage1.epochs=1", "stage2.epochs=2", "run.progress=false",
     "eval.n_qualitative=1", "run.threads=1",
 ]
+
+
+def train_tiny_shift(artifacts, run_dir, *extra: str, preset: str = "cpu-small"):
+    """A tiny SHIFT run (HetSNGP head, one stage-2 epoch, no figures) trained into ``run_dir``
+    with the post-hoc temperature unless ``extra`` overrides it; returns ``run_dir``."""
+    from model.config import load_config
+    from model.train import run_full
+
+    cfg = load_config(preset, [*TINY, f"data.artifacts={artifacts}", "model.name=shift", "stage2.epochs=1",
+                               "eval.n_qualitative=0", "eval.calibrate=temperature", *extra])
+    run_full(cfg, run_dir)
+    return run_dir
