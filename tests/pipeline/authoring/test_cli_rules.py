@@ -80,7 +80,7 @@ def test_generate_review_approve_label(workspace, minilm_index):
     assert meta["approval"]["key_id"] == local_signer(create=False).key_id
     assert f"sha256 {meta['sha256']}" in r.output and f"rule text: {RULE}" in r.output
     assert store(workspace).load(cid).status == "approved"
-    assert invoke("review", "--list", "--workspace", workspace).output == ""
+    assert invoke("review", "--list", "--workspace", workspace).stdout == ""  # the TSV list: empty
 
     # Label: the labeller's hash-checking loader + ContextBuilder on the trial samples gives the
     # very labels the sandboxed trial reported.
@@ -202,7 +202,7 @@ def test_reject_with_reason(workspace, pending):
     c = store(workspace).load(cid)
     assert c.status == "rejected" and c.history[-1] == {**c.history[-1], "action": "rejected",
                                                         "by": "bob", "reason": "ignores the footprint"}
-    assert invoke("review", "--list", "--workspace", workspace).output == ""
+    assert invoke("review", "--list", "--workspace", workspace).stdout == ""  # the TSV list: empty
     assert cid in invoke("review", "--list", "--all", "--workspace", workspace).output
     assert invoke("review", cid, "--approve", "--workspace", workspace).exit_code == 2
 
