@@ -86,11 +86,16 @@ def caused_by_interrupt(exc: BaseException) -> bool:
     extension module's initialisation or a library's callback often surfaces as that library's
     own error (``ImportError: initialization failed``, a pydantic error, DuckDB's "Query
     interrupted")."""
+    # both links of every exception: numpy's "multiarray failed to import" has a __cause__ (its own
+    # first ImportError) *and* a __context__ (the KeyboardInterrupt it was raised while handling)
+    todo: list[BaseException | None] = [exc]
     seen: set[int] = set()
-    e: BaseException | None = exc
-    while e is not None and id(e) not in seen:
+    while todo:
+        e = todo.pop()
+        if e is None or id(e) in seen:
+            continue
         if isinstance(e, KeyboardInterrupt):
             return True
         seen.add(id(e))
-        e = e.__cause__ or e.__context__
+        todo += [e.__cause__, e.__context__]
     return False

@@ -146,3 +146,19 @@ def test_an_empty_candidate_list_says_so_on_stderr_only(tmp_path):
     res = runner.invoke(rules_app, ["review", "--list", "-w", str(tmp_path)])
     assert res.exit_code == 0 and res.stdout == ""
     assert "no reviewable candidates" in res.stderr
+
+
+def test_an_interrupt_is_found_on_either_link_of_the_chain():
+    """numpy's "multiarray failed to import" is raised *from* its first ImportError while handling
+    the KeyboardInterrupt: the interrupt is on the __context__ of an exception that has a __cause__."""
+    first = ImportError("first")
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt:
+            raise ImportError("numpy._core.multiarray failed to import") from first
+    except ImportError as e:
+        outer = e
+    assert outer.__cause__ is first and isinstance(outer.__context__, KeyboardInterrupt)
+    assert sigint.caused_by_interrupt(outer)
+    assert not sigint.caused_by_interrupt(first)
