@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from model.runtime import atomic_write_text
 
@@ -49,15 +50,17 @@ def export_nuscenes(run_dir: str | Path, path: str | Path, *, role: str = "test"
     if top_k > p.num_anchors:
         raise ConfigError(f"--top-k {top_k} is more than the run's {p.num_anchors} anchors")
     ds = p.dataset(role, rules=())
-    tokens = sample_columns(ds.root, ds.sample_idx, ("instance_token", "sample_token"))
+    # tokens and poses read once (predict_dataset would re-read the poses for every batch)
+    cols = sample_columns(ds.root, ds.sample_idx, ("instance_token", "sample_token", "x", "y", "yaw"))
+    pose = torch.from_numpy(np.stack([cols["x"], cols["y"], cols["yaw"]], 1).astype(np.float64))
     records: list[dict[str, Any]] = []
     for start in range(0, len(ds), batch_size):
         rows = np.arange(start, min(start + batch_size, len(ds)))
-        pred = p.predict_dataset(ds, rows, seed=seed, top_k=top_k)
+        pred = p.predict(ds.batch(rows), seed=seed, top_k=top_k, pose=pose[rows])
         traj = pred.trajectories_global.numpy()
         probs = pred.top_k_probs.double().numpy()
         for j, r in enumerate(rows):
-            records.append({"instance": str(tokens["instance_token"][r]), "sample": str(tokens["sample_token"][r]),
+            records.append({"instance": str(cols["instance_token"][r]), "sample": str(cols["sample_token"][r]),
                             "prediction": traj[j].tolist(), "probabilities": probs[j].tolist()})
         if progress is not None:
             progress(int(rows[-1]) + 1, len(ds))

@@ -25,15 +25,12 @@ from pipeline.labelling.schema import SAMPLES_SCHEMA, raster_file_name
 
 def build_base(cfg: BuildConfig, nusc, helper, dataroot: Path, base_dir: Path, raster: RasterConfig, timings: dict) -> None:
     """samples.parquet + anchors + sample failures of the base (computed in memory, then written)."""
-    from rich.console import Console
-    from rich.progress import Progress
-
     from pipeline.labelling.samples import split_tokens
+    from pipeline.progress import counting_progress
 
     t0 = time.perf_counter()
     n_tokens = len(split_tokens(str(dataroot), cfg.version, cfg.limit))
-    # stderr: stdout carries only the dataset directory (`DS=$(shift-label build ...)`)
-    with Progress(disable=cfg.quiet, transient=True, console=Console(stderr=True)) as prog:
+    with counting_progress("samples", enabled=not cfg.quiet) as prog:  # on stderr, like every bar
         task = prog.add_task("samples", total=n_tokens)
         tab, failures = collect_samples(
             nusc, helper, str(dataroot), cfg.version, cfg.seed, progress=lambda: prog.advance(task), limit=cfg.limit
