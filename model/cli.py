@@ -222,6 +222,8 @@ SeedOpt = typer.Option(None, "--seed", help="Random seed (run.seed, 0 .. 2**32 -
 DeviceOpt = typer.Option(None, "--device", help="auto | cpu | cuda[:N] (run.device).")
 ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run from its last checkpoint.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars.")
+TensorboardOpt = typer.Option(False, "--tensorboard", help="Also log the training curves for TensorBoard "
+                              "(run.tensorboard): OUT/<stage>/tensorboard; needs the tensorboard package.")
 PrintConfigOpt = typer.Option(False, "--print-config", help="Print the resolved config (preset + --set, as TOML) "
                               "on stdout and exit without training.")
 
@@ -345,12 +347,12 @@ def stage1(
     artifacts: str = ArtifactsOpt, out: Path = OutOpt, model: str = ModelOpt, preset: str = PresetOpt,
     sets: list[str] = SetOpt, mode: str = typer.Option(None, "--mode", help="unified | chained (stage1.mode)."),
     seed: int = SeedOpt, device: str = DeviceOpt, resume: bool = ResumeOpt, quiet: bool = QuietOpt,
-    print_config: bool = PrintConfigOpt,
+    tensorboard: bool = TensorboardOpt, print_config: bool = PrintConfigOpt,
 ) -> None:
     """Stage 1: learn the rule prior (multi-label rule compliance of every anchor); writes the prior to OUT/prior/."""
     from model.train import run_stage1
 
-    extra = [f"stage1.mode={mode}"] if mode else []
+    extra = ([f"stage1.mode={mode}"] if mode else []) + (["run.tensorboard=true"] if tensorboard else [])
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
     if print_config:
         return _print_config(cfg)
@@ -366,12 +368,12 @@ def stage2(
     prior: Path = typer.Option(None, "--prior", help="Prior directory from `shift-train stage1` (OUT/prior; models with rules)."),
     from_scratch: bool = typer.Option(False, "--from-scratch", help="Random init instead of the prior's weights."),
     sets: list[str] = SetOpt, seed: int = SeedOpt, device: str = DeviceOpt, resume: bool = ResumeOpt,
-    quiet: bool = QuietOpt, print_config: bool = PrintConfigOpt,
+    quiet: bool = QuietOpt, tensorboard: bool = TensorboardOpt, print_config: bool = PrintConfigOpt,
 ) -> None:
     """Stage 2: train the posterior on the ground-truth anchors, regularised by --prior."""
     from model.train import run_stage2
 
-    extra = ["stage2.init_from_prior=false"] if from_scratch else []
+    extra = (["stage2.init_from_prior=false"] if from_scratch else []) + (["run.tensorboard=true"] if tensorboard else [])
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
     if print_config:
         return _print_config(cfg)
@@ -387,13 +389,13 @@ def run(
     sets: list[str] = SetOpt, from_scratch: bool = typer.Option(False, "--from-scratch", help="Stage 2 from random init."),
     evaluate: bool = typer.Option(True, "--evaluate/--no-evaluate", help="Evaluate on the test role at the end."),
     seed: int = SeedOpt, device: str = DeviceOpt, resume: bool = ResumeOpt, quiet: bool = QuietOpt,
-    print_config: bool = PrintConfigOpt,
+    tensorboard: bool = TensorboardOpt, print_config: bool = PrintConfigOpt,
 ) -> None:
     """Stage 1 (if the model uses rules) + stage 2 (+ evaluation) into one run directory."""
     from model.evaluate import evaluate_run
     from model.train import run_full
 
-    extra = ["stage2.init_from_prior=false"] if from_scratch else []
+    extra = (["stage2.init_from_prior=false"] if from_scratch else []) + (["run.tensorboard=true"] if tensorboard else [])
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
     if print_config:
         return _print_config(cfg)

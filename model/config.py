@@ -70,6 +70,7 @@ class RunConfig:
     deterministic: bool = True  # torch.use_deterministic_algorithms on CPU; cudnn.deterministic on GPU
     threads: int = 0  # torch intra-op threads; 0 = torch default
     progress: bool = True  # rich progress bars
+    tensorboard: bool = False  # also write the training curves to <stage dir>/tensorboard (model.curves)
 
 
 @dataclass

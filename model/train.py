@@ -59,6 +59,8 @@ from torch.utils.data import DataLoader, DistributedSampler
 from model.api import Batch, ModelOutput
 from model.checkpoint import checkpoint_meta
 from model.config import MAX_SEED, Config, ConfigError, StageConfig, config_hash, dump_toml
+from model.curves import CurveLogger
+from model.curves import check_available as check_curves_available
 from model.runtime import (
     DistInfo,
     atomic_save,
@@ -176,6 +178,8 @@ def check_ranges(cfg: Config) -> Config:
         if cfg.batch_size(stage) == 1:
             key = f"{stage}.batch_size" if getattr(cfg, stage).batch_size > 0 else "data.batch_size"
             raise _bad(key, ">= 2 (BatchNorm cannot train on a batch of one sample)", 1)
+    if cfg.run.tensorboard:
+        check_curves_available()
     from model.backbones import list_backbones  # a registry: the names registered
 
     if cfg.model.backbone not in list_backbones():
@@ -602,6 +606,7 @@ def fit(ctx: Context, model: nn.Module, task: Task, stage: StageConfig, batch_si
     scaler = torch.amp.GradScaler(enabled=ctx.amp_dtype == torch.float16)
 
     kept = start_epoch  # epochs whose state last.pt holds
+    curves = CurveLogger(run_dir, ctx.cfg.run.tensorboard and ctx.dist.is_main, start_epoch)
     try:
         for epoch in range(start_epoch, stage.epochs):
             if bad >= stage.patience:
@@ -647,6 +652,7 @@ def fit(ctx: Context, model: nn.Module, task: Task, stage: StageConfig, batch_si
                 else:
                     bad += 1
                 history.append(row)
+                curves.log(row)
                 atomic_save({"model": unwrap(model).state_dict(), "sn": sn_state(model),
                              "optimizer": opt.state_dict(),
                              "rng": capture_rng(), "epoch": epoch, "history": history,
@@ -661,6 +667,8 @@ def fit(ctx: Context, model: nn.Module, task: Task, stage: StageConfig, batch_si
                 raise StopTraining(f"stopped after epoch {epoch} of {run_dir}")
     except KeyboardInterrupt:
         raise TrainingInterrupted(_interrupted(label or task.name, last, kept, stage.epochs, run_dir)) from None
+    finally:
+        curves.close()
 
     if best_epoch < 0:
         raise TrainingError(f"{task.name}: no epoch produced a finite validation {task.monitor}")
@@ -738,7 +746,8 @@ def _print_epoch(label: str, row: dict[str, Any], monitor: str) -> None:
 
 #: Config fields that never change a run's outputs: where the artifacts live (their dataset id
 #: stands in for them), how progress is shown, how many loader processes feed the batches.
-_NOT_IDENTITY: tuple[tuple[str, str], ...] = (("data", "artifacts"), ("data", "num_workers"), ("run", "progress"))
+_NOT_IDENTITY: tuple[tuple[str, str], ...] = (("data", "artifacts"), ("data", "num_workers"), ("run", "progress"),
+                                               ("run", "tensorboard"))
 
 
 def run_identity(cfg: Config, manifest: dict[str, Any]) -> dict[str, Any]:
