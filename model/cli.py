@@ -455,7 +455,7 @@ def experiment(
 ) -> None:
     """Run a named protocol over seeds and write OUT/NAME/table.md (mean ± std, paired differences vs SNGP_U
     with 95 % intervals, rule violations, prior quality) and its figures, like the paper."""
-    from model.experiments import run_all, run_experiment
+    from model.experiments import run_all, run_experiment, write_index
 
     seed_list = _parse_seeds(seeds)
     extra = list(sets or []) + (["run.progress=false"] if quiet else [])
@@ -476,6 +476,7 @@ def experiment(
     table = run_experiment(name, artifacts, out=out, seeds=seed_list, preset=preset, overrides=extra,
                            resume=not fresh, rows=rows.split(",") if rows else None, jobs=jobs,
                            eval_seed=eval_seed, log=log)
+    write_index(out)  # OUT/index.md lists every table OUT now holds, each as it was run
     sys.stdout.write(table.read_text())
 
 

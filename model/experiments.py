@@ -52,7 +52,7 @@ from model.config import MODELS, ConfigError, dump_toml, load_config
 from model.runtime import atomic_write_json, atomic_write_text
 
 __all__ = ["EXPERIMENTS", "PROTOCOLS", "Row", "Protocol", "format_table", "paired_stats", "row_metrics",
-           "run_all", "run_experiment"]
+           "run_all", "run_experiment", "write_index"]
 
 TABLE_METRICS = (("minADE_1", "minADE₁"), ("minADE_5", "minADE₅"), ("minFDE_1", "minFDE₁"),
                  ("NLL_raw", "NLL raw"), ("NLL", "NLL (T)"), ("ECE_raw", "ECE raw"), ("ECE", "ECE (T)"),
@@ -766,25 +766,41 @@ def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), se
 def run_all(artifacts: str, *, out: Path = Path("results"), names: Sequence[str] = EXPERIMENTS,
             log: Callable[[str], None] = print, **kwargs) -> Path:
     """Every protocol of `names` in turn (shared priors, copied twin runs), then
-    OUT/index.md: one line per table with its wall time, and the total. Returns index.md."""
+    OUT/index.md (:func:`write_index`). Returns index.md."""
     out = Path(out)
     t0 = time.perf_counter()
-    lines = []
-    cpu_total = 0.0
     for name in names:
-        t = time.perf_counter()
         run_experiment(name, artifacts, out=out, log=log, **kwargs)
-        cpu = sum(json.loads((out / name / "results.json").read_text())["cpu_s"].values())
+    return write_index(out, names, total_wall_s=time.perf_counter() - t0)
+
+
+def write_index(out: Path, names: Sequence[str] = EXPERIMENTS, *, total_wall_s: float | None = None) -> Path:
+    """OUT/index.md: one line per table that OUT holds, read from its own ``results.json`` (seeds,
+    preset, wall time and CPU time of the invocation that wrote it), and the totals. Tables run
+    by separate invocations (e.g. Table I with more seeds) are described as they were run.
+    ``total_wall_s``: the wall time of one invocation that wrote them all (else the sum)."""
+    out = Path(out)
+    lines, wall, cpu_total, setups = [], 0.0, 0.0, set()
+    for name in names:
+        path = out / name / "results.json"
+        if not path.exists():
+            continue
+        res = json.loads(path.read_text())
+        cpu = sum(res["cpu_s"].values())
+        wall += res["wall_time_s"]
         cpu_total += cpu
-        lines.append(f"| [{PROTOCOLS[name].title}]({name}/table.md) | {time.perf_counter() - t:.0f} s | {cpu:.0f} s |")
-    total = time.perf_counter() - t0
-    seeds = list(kwargs.get("seeds", range(5)))
+        setups.add((res["preset"], res["artifacts"], res["jobs"]))
+        seeds = res["seeds"]
+        lines.append(f"| [{PROTOCOLS[name].title}]({name}/table.md) | {len(seeds)} ({', '.join(map(str, seeds))}) "
+                     f"| {res['trained_or_evaluated']} | {res['wall_time_s']:.0f} s | {cpu:.0f} s |")
+    total = wall if total_wall_s is None else total_wall_s
+    setup = "; ".join(f"preset `{p}`, artifacts `{a}`, {j} parallel job(s)" for p, a, j in sorted(setups))
     text = "\n".join([
         "# Experiment tables", "",
-        f"Written by `shift-train experiment all` ({len(seeds)} seed(s), {kwargs.get('jobs', 1)} parallel job(s), "
-        f"{os.cpu_count()} CPU core(s), preset `{kwargs.get('preset', 'cpu-small')}`, artifacts `{artifacts}`). "
-        "Wall time of this invocation (finished runs are reused, so a re-run is faster):", "",
-        "| table | wall time | CPU time of its jobs |", "|---|---|---|", *lines,
-        f"| all | {total:.0f} s ({total / 60:.1f} min) | {cpu_total:.0f} s |", ""])
+        f"Written by `shift-train experiment` ({setup}; {os.cpu_count()} CPU core(s)). Per table: its seeds, the "
+        "runs its invocation trained or evaluated (finished runs are reused, so a re-run is faster), and "
+        "that invocation's wall time and the CPU time of its jobs:", "",
+        "| table | seeds | runs trained or evaluated | wall time | CPU time of its jobs |", "|---|---|---|---|---|",
+        *lines, f"| all | | | {total:.0f} s ({total / 60:.1f} min) | {cpu_total:.0f} s |", ""])
     atomic_write_text(out / "index.md", text)
     return out / "index.md"

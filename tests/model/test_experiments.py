@@ -16,6 +16,7 @@ from model.experiments import (
     paired_stats,
     run_all,
     run_experiment,
+    write_index,
 )
 
 from .train.helpers import TINY
@@ -94,7 +95,12 @@ def test_experiment_all_writes_every_table_and_copies_shared_runs(tiny_artifacts
     index = run_all(str(tiny_artifacts), out=tmp_path, names=("full", "ablation"), seeds=[0, 1],
                     overrides=FAST, log=logs.append, reps=200)
     text = index.read_text()
-    assert "[Table I: full training data](full/table.md)" in text and "| all |" in text
+    assert "[Table I: full training data](full/table.md) | 2 (0, 1) |" in text and "| all |" in text
+    # a table re-run alone with other seeds is indexed as it was run, beside the others
+    run_experiment("full", str(tiny_artifacts), out=tmp_path, seeds=[0, 1, 2], overrides=FAST, log=logs.append,
+                   reps=200)
+    text = write_index(tmp_path).read_text()
+    assert "(full/table.md) | 3 (0, 1, 2) |" in text and "(ablation/table.md) | 2 (0, 1) |" in text
     for name in ("full", "ablation"):
         assert (tmp_path / name / "table.md").exists() and (tmp_path / name / "paired_differences.png").exists()
     # SNGP_U and SHIFT unified of the ablation are the runs of `full`: copied, not trained again
