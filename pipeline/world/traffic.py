@@ -20,6 +20,12 @@ crossings are used only while the road's phase is red.
 A configurable fraction of drivers violate rules when the opportunity arises (running a late
 amber or a fresh red, rolling through a stop sign, not yielding, passing a pedestrian waiting at a
 crossing); each violation is logged with its time window, never written to the tables.
+
+Modules: the agent records and their kinematics (route events, speed envelope, IDM,
+integration, pedestrian paths, frame records) live in ``agents.py``, the signal phases and the
+right-of-way decision at a junction line in ``junction_control.py``. This module owns the scene:
+its population, one simulation step (:meth:`Scene.step`, one method per phase) and the
+recording of key frames.
 """
 
 from __future__ import annotations
@@ -30,18 +36,25 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.world.mapbuild import Junction, Lane, WorldMap
+from pipeline.world.agents import (
+    VEHICLE_TYPES,
+    CEvent,
+    JEvent,
+    Pedestrian,
+    Vehicle,
+    advance,
+    follow_route,
+    idm_accel,
+    locate_crossing,
+    pedestrian_record,
+    sidewalk_path,
+    speed_cap,
+    vehicle_record,
+)
+from pipeline.world.junction_control import Signals, junction_decision, light_changed
+from pipeline.world.mapbuild import Lane, WorldMap
 
 VIOLATION_KINDS = ("red_light", "amber_late", "rolling_stop", "no_yield", "ped_not_yielded")
-
-# category, (width, length, height), share, a_max, b_comf, speed factor
-VEHICLE_TYPES = (
-    ("vehicle.car", (1.9, 4.6, 1.7), 0.76, 1.6, 2.2, 1.0),
-    ("vehicle.truck", (2.5, 8.0, 3.2), 0.09, 1.0, 1.8, 0.9),
-    ("vehicle.bus.rigid", (2.9, 11.5, 3.3), 0.06, 0.9, 1.6, 0.85),
-    ("vehicle.motorcycle", (0.8, 2.1, 1.5), 0.09, 2.4, 2.6, 1.05),
-)
-
 
 @dataclass
 class SimConfig:
@@ -68,109 +81,6 @@ class SimConfig:
     stop_dwell_s: tuple[float, float] = (1.5, 2.5)
     yield_gap_s: float = 4.0
     violator_gap_s: float = 1.2
-
-
-@dataclass
-class JEvent:
-    conn: Lane
-    junction: Junction
-    control: str
-    group: int
-    s_stop: float
-    s_entry: float
-    s_exit: float
-    rank: int
-    next_lane: str | None
-    next_start: float
-    acquired: bool = False
-    committed: bool = False  # entered as a recorded violation: no re-check at the line
-    stop_t0: float | None = None
-    stopped_at: float | None = None  # time the mandatory stop was completed
-    rolled: bool = False
-
-
-@dataclass
-class CEvent:
-    token: str
-    s0: float
-    s1: float
-    s_stop: float
-    decided_violation: bool = False
-
-
-class Vehicle:
-    __slots__ = (
-        "id",
-        "cat",
-        "w",
-        "l",
-        "h",
-        "a_max",
-        "b",
-        "vf",
-        "route",
-        "starts",
-        "rx",
-        "ry",
-        "ryaw",
-        "rs",
-        "env_s",
-        "env_v",
-        "length",
-        "jevents",
-        "cevents",
-        "s",
-        "v",
-        "is_ego",
-        "viol",
-        "alive",
-        "holding",
-        "sink",
-        "dwell",
-        "parked",
-    )
-
-    def __init__(self):
-        self.parked = False
-
-
-@dataclass
-class Pedestrian:
-    id: int
-    xy: np.ndarray  # [N, 2]
-    s_arr: np.ndarray
-    speed: float
-    s: float
-    crossing: str | None
-    s_curb: float = 0.0
-    s_enter: float = 0.0
-    s_exit: float = 0.0
-    signal: tuple[Junction, int] | None = None
-    alive: bool = True
-    standing: bool = False
-
-
-class Signals:
-    """Hidden signal phases of every signalised junction of a map for one scene."""
-
-    def __init__(self, wm: WorldMap, rng: np.random.Generator):
-        self.offsets = {
-            j.key: float(rng.uniform(0, 200)) for j in wm.junctions if j.control == "signal"
-        }
-
-    def state(self, j: Junction, group: int, t: float) -> tuple[str, float, float]:
-        """(state, seconds since this state began, seconds until it ends)."""
-        g, a, r = j.signal_cycle
-        per = g + a + r
-        cycle = per * j.n_groups
-        tau = (t + self.offsets[j.key]) % cycle
-        start = group * per
-        rel = (tau - start) % cycle
-        if rel < g:
-            return "green", rel, g - rel
-        if rel < g + a:
-            return "amber", rel - g, g + a - rel
-        return "red", rel - g - a, cycle - rel
 
 
 class Scene:
@@ -236,57 +146,7 @@ class Scene:
             set() if is_ego else {k for k, p in cfg.violation_rates.items() if rng.random() < p}
         )
         veh.dwell = float(rng.uniform(*cfg.stop_dwell_s))
-        veh.route = [ln.token for ln in route]
-        starts, xs, ys, yaws, ss = [], [], [], [], []
-        off = 0.0
-        jevents, cevents = [], []
-        for k, ln in enumerate(route):
-            starts.append(off)
-            p = ln.pts if k == 0 else ln.pts[1:]
-            xs.append(p[:, 0])
-            ys.append(p[:, 1])
-            yaws.append(p[:, 2])
-            ss.append(p[:, 3] + off)
-            if ln.arm_in is not None and k + 1 < len(route) and route[k + 1].is_connector:
-                c = route[k + 1]
-                nxt = route[k + 2] if k + 2 < len(route) else None
-                arm = ln.arm_in
-                jevents.append(
-                    JEvent(
-                        c,
-                        arm.junction,
-                        arm.control,
-                        arm.group,
-                        off + (ln.stop_s or ln.length - 0.5),
-                        off + ln.length,
-                        off + ln.length + c.length,
-                        c.rank,
-                        nxt.token if nxt else None,
-                        off + ln.length + c.length,
-                    )
-                )
-            for tok, s0, s1 in ln.crossings:
-                stop = ln.ped_stopline_s.get(tok, s0 - 0.6)
-                cevents.append(CEvent(tok, off + s0, off + s1, off + stop))
-            off += ln.length
-        veh.starts = np.asarray(starts)
-        veh.rx, veh.ry = np.concatenate(xs), np.concatenate(ys)
-        veh.ryaw = np.unwrap(np.concatenate(yaws))
-        veh.rs = np.concatenate(ss)
-        veh.length = off
-        veh.jevents, veh.cevents = jevents, cevents
-        # Speed envelope on a 1 m grid: lane limits, curvature (a_lat <= 2 m/s^2), braking 1.5 m/s^2.
-        grid = np.arange(0.0, off + 1.0, 1.0)
-        yaw_g = np.interp(grid, veh.rs, veh.ryaw)
-        k = np.abs(np.gradient(yaw_g, grid)) if len(grid) > 2 else np.zeros_like(grid)
-        k = np.maximum(np.convolve(k, np.ones(5) / 5, mode="same"), 1e-4)
-        lim = np.minimum(
-            np.interp(grid, veh.starts, [ln.speed for ln in route], right=route[-1].speed),
-            np.sqrt(2.0 / k),
-        )
-        q = lim**2 + 2 * 1.5 * grid
-        env = np.sqrt(np.maximum(np.minimum.accumulate(q[::-1])[::-1] - 2 * 1.5 * grid, 0.0))
-        veh.env_s, veh.env_v = grid, env.tolist()
+        follow_route(veh, route)
         veh.s, veh.v = s, v
         veh.alive = True
         veh.holding = []
@@ -373,39 +233,11 @@ class Scene:
         cross = rng.random() < 0.75
         s_a = float(np.clip(s_c + rng.choice([-1, 1]) * rng.uniform(8, 35), 1.0, L - 1.0))
         s_b = float(np.clip(s_c + rng.choice([-1, 1]) * rng.uniform(8, 35), 1.0, L - 1.0))
-        pts = road.pts
-
-        def along(s0, s1, lat):
-            n = max(2, int(abs(s1 - s0)) + 1)
-            s = np.linspace(s0, s1, n)
-            x = np.interp(s, pts[:, 3], pts[:, 0])
-            y = np.interp(s, pts[:, 3], pts[:, 1])
-            yaw = np.interp(s, pts[:, 3], pts[:, 2])
-            return np.stack([x - lat * np.sin(yaw), y + lat * np.cos(yaw)], axis=1)
-
-        if cross:
-            xy = np.concatenate([along(s_a, s_c, lat_a), along(s_c, s_b, lat_b)], axis=0)
-        else:
-            xy = along(s_a, s_b, lat_a)
-        seg = np.hypot(*np.diff(xy, axis=0).T)
-        s_arr = np.concatenate([[0.0], np.cumsum(seg)])
+        xy, s_arr = sidewalk_path(road.pts, s_a, s_c, s_b, lat_a, lat_b, cross)
         speed = float(rng.uniform(1.1, 1.6))
         ped = Pedestrian(self._new_id(), xy, s_arr, speed, 0.0, cr.token if cross else None)
         if cross:
-            from shapely.geometry import LineString
-
-            line = LineString(xy)
-            inter = line.intersection(cr.polygon)
-            if inter.is_empty:
-                ped.crossing = None
-            else:
-                import shapely
-
-                ss = line.project(shapely.points(shapely.get_coordinates(inter)))
-                ped.s_enter, ped.s_exit = float(ss.min()), float(ss.max())
-                ped.s_curb = ped.s_enter - 0.5
-                if cr.arm is not None and cr.arm.junction.control == "signal":
-                    ped.signal = (cr.arm.junction, cr.arm.group)
+            locate_crossing(ped, cr)
         if initial:
             hi = ped.s_curb if ped.crossing else s_arr[-1]
             ped.s = float(rng.uniform(0, max(hi - 0.1, 0.0)))
@@ -416,17 +248,35 @@ class Scene:
     def _front(self, v: Vehicle) -> float:
         return v.s + v.l / 2
 
-    def _speed_cap(self, v: Vehicle) -> float:
-        i = min(max(int(v.s + v.l / 2), 0), len(v.env_v) - 1)  # 1 m grid
-        return v.env_v[i] * v.vf
-
-    def _record_violation(self, v: Vehicle, kind: str, t0: float, t1: float):
+    def record_violation(self, v: Vehicle, kind: str, t0: float, t1: float):
         self.violations.append({"agent": v.id, "kind": kind, "t0": t0, "t1": t1})
 
     def step(self):
+        """Advance the scene by ``cfg.dt``: observe (occupancy, pending junction events,
+        crossing state), move the pedestrians, decide every vehicle's acceleration and limit,
+        integrate, spawn."""
         cfg, t, dt = self.cfg, self.t, self.cfg.dt
         alive = [v for v in self.vehicles if v.alive]
-        # Lane occupancy: lane token -> [(vehicle, rear_local, front_local)].
+        occ = self._occupancy(alive)
+        pending = self._pending(alive)
+        veh_block = self._crossings_blocked(alive)
+        claimed = self._walk(veh_block, t, dt)
+        ped_in = self._peds_on_crossings()
+        # Vehicles decide one after the other: a reservation taken by one is seen by the next.
+        accel: dict[int, float] = {}
+        limits: dict[int, float] = {}
+        for v in alive:
+            accel[v.id], limits[v.id] = self._decide(v, t, occ, pending, ped_in, claimed)
+        self._integrate(alive, accel, limits, dt)
+        self._spawn(occ)
+        if self.rng.random() < cfg.ped_spawn_rate_hz * dt:
+            self._spawn_ped()
+        self.t += dt
+
+    # ---- step phases: observation ------------------------------------------------------------
+    @staticmethod
+    def _occupancy(alive: list[Vehicle]) -> dict[str, list]:
+        """Lane occupancy: lane token -> [(vehicle, rear_local, front_local)]."""
         occ: dict[str, list] = {}
         for v in alive:
             rear, front = v.s - v.l / 2, v.s + v.l / 2
@@ -434,7 +284,11 @@ class Scene:
             k1 = max(bisect.bisect_right(v.starts, front) - 1, 0)
             for k in range(k0, k1 + 1):
                 occ.setdefault(v.route[k], []).append((v, rear - v.starts[k], front - v.starts[k]))
-        # Pending junction events per junction: vehicle -> (event, distance to stop line).
+        return occ
+
+    @staticmethod
+    def _pending(alive: list[Vehicle]) -> dict[str, list]:
+        """Pending junction events per junction: vehicle -> (event, distance to stop line)."""
         pending: dict[str, list] = {}
         for v in alive:
             for ev in v.jevents:
@@ -444,9 +298,11 @@ class Scene:
                 if d < 90:
                     pending.setdefault(ev.junction.key, []).append((v, ev, d))
                 break
-        # Crossing state.
-        ped_in: dict[str, bool] = {}
-        claimed: dict[str, bool] = {}
+        return pending
+
+    @staticmethod
+    def _crossings_blocked(alive: list[Vehicle]) -> dict[str, bool]:
+        """Crossings a vehicle is on or too close to stop before (pedestrians wait for them)."""
         veh_block: dict[str, bool] = {}
         for v in alive:
             front, rear = v.s + v.l / 2, v.s - v.l / 2
@@ -457,7 +313,13 @@ class Scene:
                     break
                 if front > ce.s0 - (v.v * v.v / 8.0 + 1.5) and rear < ce.s1 + 0.8:
                     veh_block[ce.token] = True
-        # Pedestrians.
+        return veh_block
+
+    # ---- step phases: pedestrians --------------------------------------------------------------
+    def _walk(self, veh_block: dict[str, bool], t: float, dt: float) -> dict[str, bool]:
+        """Move the pedestrians; one waiting at a kerb claims its crossing. Returns the claimed
+        crossings."""
+        claimed: dict[str, bool] = {}
         for p in self.peds:
             if not p.alive or p.standing:
                 continue
@@ -476,126 +338,115 @@ class Scene:
             p.s = min(target, p.s_arr[-1])
             if p.s >= p.s_arr[-1] - 1e-6:
                 p.alive = False
+        return claimed
+
+    def _peds_on_crossings(self) -> dict[str, bool]:
+        ped_in: dict[str, bool] = {}
         for p in self.peds:
             if p.alive and p.crossing is not None and p.s_enter - 0.4 <= p.s <= p.s_exit + 0.4:
                 ped_in[p.crossing] = True
+        return ped_in
 
-        # Vehicles: decisions.
-        accel: dict[int, float] = {}
-        limits: dict[int, float] = {}
-        for v in alive:
-            front, rear = v.s + v.l / 2, v.s - v.l / 2
-            v0 = max(self._speed_cap(v), 0.5)
-            obstacle = math.inf
-            soft_cap = math.inf
-            # Leader.
-            lead_gap, lead_v = math.inf, 0.0
-            kf = max(bisect.bisect_right(v.starts, front) - 1, 0)
-            k = kf
-            while k < len(v.route) and v.starts[k] < front + 70:
-                for u, r_loc, f_loc in occ.get(v.route[k], ()):
-                    if u is v:
-                        continue
-                    if v.starts[k] + f_loc > front + 0.01:
-                        gap = v.starts[k] + r_loc - front
-                        if gap < lead_gap:
-                            lead_gap, lead_v = gap, u.v
-                k += 1
-            # Junction events.
-            if v.holding:
-                for ev in [e for e in v.holding if e.s_exit + 0.5 < rear]:
+    # ---- step phases: vehicle decisions --------------------------------------------------------
+    def _decide(self, v: Vehicle, t: float, occ, pending, ped_in, claimed) -> tuple[float, float]:
+        """(acceleration, hard limit on the front's route s) of vehicle ``v`` this step."""
+        front, rear = v.s + v.l / 2, v.s - v.l / 2
+        v0 = max(speed_cap(v), 0.5)
+        lead_gap, lead_v = self._leader(v, front, occ)
+        obstacle, soft_cap = self._junction_limits(v, front, rear, lead_gap, t, pending, occ)
+        obstacle = self._crossing_limit(v, front, rear, obstacle, t, ped_in, claimed)
+        a = idm_accel(v, min(v0, soft_cap), front, lead_gap, lead_v, obstacle)
+        lim = obstacle
+        if lead_gap < math.inf:
+            lim = min(lim, front + lead_gap - 0.3)
+        return max(a, -9.0), lim
+
+    @staticmethod
+    def _leader(v: Vehicle, front: float, occ) -> tuple[float, float]:
+        """(gap to, speed of) the nearest vehicle ahead on the route within 70 m."""
+        lead_gap, lead_v = math.inf, 0.0
+        kf = max(bisect.bisect_right(v.starts, front) - 1, 0)
+        k = kf
+        while k < len(v.route) and v.starts[k] < front + 70:
+            for u, r_loc, f_loc in occ.get(v.route[k], ()):
+                if u is v:
+                    continue
+                if v.starts[k] + f_loc > front + 0.01:
+                    gap = v.starts[k] + r_loc - front
+                    if gap < lead_gap:
+                        lead_gap, lead_v = gap, u.v
+            k += 1
+        return lead_gap, lead_v
+
+    def _junction_limits(
+        self, v: Vehicle, front: float, rear: float, lead_gap: float, t: float, pending, occ
+    ) -> tuple[float, float]:
+        """(stop obstacle, soft speed cap) from the next junction event: reservations are
+        released behind the vehicle, reconsidered when the light changes, decided ahead."""
+        obstacle = math.inf
+        soft_cap = math.inf
+        if v.holding:
+            for ev in [e for e in v.holding if e.s_exit + 0.5 < rear]:
+                self._release(v, ev)
+        for ev in v.jevents:
+            if ev.s_exit < rear:
+                continue
+            if ev.acquired:
+                if light_changed(self.signals, v, ev, front, t):
+                    ev.acquired = False
                     self._release(v, ev)
-            for ev in v.jevents:
-                if ev.s_exit < rear:
+                else:
                     continue
-                if ev.acquired:
-                    # Drivers re-check the light until they reach the line: a reservation taken on
-                    # green is reconsidered once it is no longer green while stopping is possible.
-                    if (
-                        ev.control == "signal"
-                        and not ev.committed
-                        and front < ev.s_stop
-                        and ev.s_stop - front > v.v * v.v / (2 * 6.0)
-                        and self.signals.state(ev.junction, ev.group, t)[0] != "green"
-                    ):
-                        ev.acquired = False
-                        self._release(v, ev)
-                    else:
-                        continue
-                d = ev.s_stop - front
-                if d > 80:
-                    break
-                go = self._junction_decision(v, ev, d, t, pending, occ, front + lead_gap)
-                if go == "cap":
-                    soft_cap = min(soft_cap, 2.6)
-                    break
-                if not go:
-                    obstacle = min(obstacle, ev.s_stop if d > -0.5 else front)
-                    if ev.control == "yield" and d < 25:
-                        soft_cap = min(soft_cap, 6.0)
+            d = ev.s_stop - front
+            if d > 80:
                 break
-            # Crossings.
-            for ce in v.cevents:
-                if ce.s1 < rear:
-                    continue
-                dstop = ce.s_stop - front
-                if dstop > 60 or ce.s_stop >= obstacle:
-                    break
-                if front > ce.s0 - 0.6:  # at or on the crossing already
-                    continue
-                if ped_in.get(ce.token):
-                    obstacle = min(obstacle, ce.s_stop if dstop > 0 else ce.s0 - 0.6)
-                    break
-                if claimed.get(ce.token) and (ce.s0 - 0.6 - front) > v.v * v.v / (2 * 4.0):
-                    if "ped_not_yielded" in v.viol and not v.is_ego:
-                        if not ce.decided_violation:
-                            ce.decided_violation = True
-                            self._record_violation(
-                                v,
-                                "ped_not_yielded",
-                                t,
-                                t + (ce.s1 - front + v.l) / max(v.v, 2.0) + 0.5,
-                            )
-                        continue
-                    obstacle = min(obstacle, ce.s_stop if dstop > 0 else ce.s0 - 0.6)
-                    break
-            # IDM.
-            T, s0 = 1.3, 2.0
-            vv = v.v
-            vdes = min(v0, soft_cap)
-            free = (
-                1.0 - (vv / max(vdes, 0.1)) ** 4 if vv <= vdes else -((vv - vdes) / max(vdes, 0.5))
-            )
-            a = v.a_max * free
-            sqab = 2 * math.sqrt(v.a_max * v.b)
-            if lead_gap < math.inf:
-                g = max(lead_gap, 0.05)
-                s_star = s0 + max(0.0, vv * T + vv * (vv - lead_v) / sqab)
-                a = min(a, v.a_max * (1 - (vv / max(vdes, 0.1)) ** 4 - (s_star / g) ** 2))
-            if obstacle < math.inf:
-                g = max(obstacle - front, 0.05)
-                s_star = 0.3 + max(0.0, vv * 1.0 + vv * vv / sqab)
-                a = min(a, v.a_max * (1 - (s_star / g) ** 2))
-            accel[v.id] = max(a, -9.0)
-            lim = obstacle
-            if lead_gap < math.inf:
-                lim = min(lim, front + lead_gap - 0.3)
-            limits[v.id] = lim
+            go = junction_decision(self, v, ev, d, t, pending, occ, front + lead_gap)
+            if go == "cap":
+                soft_cap = min(soft_cap, 2.6)
+                break
+            if not go:
+                obstacle = min(obstacle, ev.s_stop if d > -0.5 else front)
+                if ev.control == "yield" and d < 25:
+                    soft_cap = min(soft_cap, 6.0)
+            break
+        return obstacle, soft_cap
 
+    def _crossing_limit(
+        self, v: Vehicle, front: float, rear: float, obstacle: float, t: float, ped_in, claimed
+    ) -> float:
+        """The stop obstacle lowered to the next crossing a pedestrian is on or has claimed
+        (unless too close to stop, or the driver does not yield to waiting pedestrians)."""
+        for ce in v.cevents:
+            if ce.s1 < rear:
+                continue
+            dstop = ce.s_stop - front
+            if dstop > 60 or ce.s_stop >= obstacle:
+                break
+            if front > ce.s0 - 0.6:  # at or on the crossing already
+                continue
+            if ped_in.get(ce.token):
+                obstacle = min(obstacle, ce.s_stop if dstop > 0 else ce.s0 - 0.6)
+                break
+            if claimed.get(ce.token) and (ce.s0 - 0.6 - front) > v.v * v.v / (2 * 4.0):
+                if "ped_not_yielded" in v.viol and not v.is_ego:
+                    if not ce.decided_violation:
+                        ce.decided_violation = True
+                        self.record_violation(
+                            v,
+                            "ped_not_yielded",
+                            t,
+                            t + (ce.s1 - front + v.l) / max(v.v, 2.0) + 0.5,
+                        )
+                    continue
+                obstacle = min(obstacle, ce.s_stop if dstop > 0 else ce.s0 - 0.6)
+                break
+        return obstacle
+
+    # ---- step phases: movement and spawning ----------------------------------------------------
+    def _integrate(self, alive: list[Vehicle], accel, limits, dt: float) -> None:
         # Integrate with hard limits (never pass a stop obstacle, never touch the leader).
         for v in alive:
-            a = accel[v.id]
-            nv = max(v.v + a * dt, 0.0)
-            ds = (v.v + nv) / 2 * dt
-            front = v.s + v.l / 2
-            lim = limits[v.id]
-            if front + ds > lim:
-                ds = max(lim - front, 0.0)
-                nv = min(nv, ds / dt)
-            if lim - (front + ds) < 0.35 and nv < 0.6:
-                nv = 0.0
-            v.s += ds
-            v.v = nv
+            advance(v, accel[v.id], limits[v.id], dt)
             if v.s - v.l / 2 > v.length:
                 if v.is_ego:
                     v.s, v.v = v.length - v.l / 2 - 0.01, 0.0
@@ -604,113 +455,12 @@ class Scene:
                     self._release(v)
             elif v.s + v.l / 2 > v.length and not v.sink:
                 v.s, v.v = v.length - v.l / 2, 0.0
-        self._spawn(occ)
-        if self.rng.random() < cfg.ped_spawn_rate_hz * dt:
-            self._spawn_ped()
-        self.t += dt
 
     def _release(self, v: Vehicle, ev: JEvent | None = None):
         """Release one reservation of ``v`` (all of them when ``ev`` is None)."""
         for e in [ev] if ev is not None else list(v.holding):
             self.holders.get(e.conn.token, set()).discard(v.id)
             v.holding.remove(e)
-
-    def _junction_decision(
-        self, v: Vehicle, ev: JEvent, d: float, t: float, pending, occ, lead_rear: float
-    ):
-        """True: go on (reservation acquired when close enough), False: stop at the line,
-        "cap": creep (rolling stop)."""
-        cfg = self.cfg
-        j = ev.junction
-        # Decide (and reserve) once IDM would start braking for the line.
-        zone = (
-            max(0.3 + v.v * 1.0 + v.v * v.v / (2 * math.sqrt(v.a_max * v.b)), v.v * v.v / 4.0) + 6.0
-        )
-        violation = None
-        if ev.control == "stop":
-            if "rolling_stop" in v.viol:
-                if d > 2.5:
-                    return "cap" if d < 18 else False
-                if not ev.rolled:
-                    ev.rolled = True
-                    ev.stopped_at = t
-                violation = "rolling_stop"
-            else:
-                if ev.stopped_at is None:
-                    if d < 1.6 and v.v < 0.15:
-                        if ev.stop_t0 is None:
-                            ev.stop_t0 = t
-                        if t - ev.stop_t0 >= v.dwell:
-                            ev.stopped_at = t
-                    if ev.stopped_at is None:
-                        return False
-            # First stopped, first go (among conflicting stopped vehicles).
-            for u, e2, _d2 in pending.get(j.key, ()):
-                if u is v or e2.control != "stop" or e2.stopped_at is None:
-                    continue
-                if e2.stopped_at < ev.stopped_at and e2.conn.token in ev.conn.conflicts:
-                    return False
-        elif ev.control == "signal":
-            st, since, _until = self.signals.state(j, ev.group, t)
-            if d > zone:
-                return st == "green"
-            if st == "amber":
-                # Go only if the line is reached before red, or if stopping would need more than
-                # 6 m/s^2 (the dilemma zone); late-amber violators go whenever within 2 s.
-                reach = (
-                    v.v > 2.0 and d + 1.0 <= v.v * _until
-                )  # (a standing vehicle never starts on amber)
-                if not reach and d > v.v * v.v / (2 * 6.0):
-                    if "amber_late" in v.viol and d < v.v * 2.0 and v.v > 4.0:
-                        violation = "amber_late"
-                    else:
-                        return False
-            elif st == "red":
-                if "red_light" in v.viol and since < 2.5 and 0 < d < v.v * 2.5 and v.v > 5.0:
-                    violation = "red_light"
-                else:
-                    return False
-        elif d > zone:
-            return ev.control == "priority"
-        # Gap acceptance against approaching higher-ranked conflicting movements.
-        if ev.rank < 2:
-            gap_need = cfg.yield_gap_s
-            gap_viol = cfg.violator_gap_s if "no_yield" in v.viol else gap_need
-            worst = math.inf
-            for u, e2, d2 in pending.get(j.key, ()):
-                if u is v or e2.rank <= ev.rank or e2.conn.token not in ev.conn.conflicts:
-                    continue
-                if e2.control == "signal":
-                    st2 = self.signals.state(j, e2.group, t)[0]
-                    if st2 == "red":
-                        continue
-                if e2.control == "stop":
-                    continue
-                t_arr = max(d2, 0.0) / max(u.v, 1.0)
-                worst = min(worst, t_arr)
-            if worst < gap_viol:
-                return False
-            if worst < gap_need and violation is None:
-                violation = "no_yield"
-        # Only the first vehicle of a queue may reserve (a queued reservation would block the
-        # junction for everybody), then: no conflicting reservation, room at the exit.
-        if lead_rear < ev.s_entry + 0.5:
-            return False
-        for tok in ev.conn.conflicts:
-            if self.holders.get(tok):
-                return False
-        if ev.next_lane is not None:
-            for u, r_loc, _f_loc in occ.get(ev.next_lane, ()):
-                if u is not v and r_loc < v.l + 2.0 and u.v < 3.0:
-                    return False
-        ev.acquired = True
-        v.holding.append(ev)
-        self.holders.setdefault(ev.conn.token, set()).add(v.id)
-        ev.committed = violation in ("red_light", "amber_late")
-        if violation is not None and not v.is_ego:
-            dur = (ev.s_exit - (v.s + v.l / 2) + v.l) / max(v.v, 2.0)
-            self._record_violation(v, violation, t - 1.0, t + min(dur, 4.0))
-        return True
 
     def _spawn(self, occ):
         cfg, rng = self.cfg, self.rng
@@ -727,50 +477,8 @@ class Scene:
 
     # ---- recording ---------------------------------------------------------------------------
     def snapshot(self) -> dict:
-        agents = []
-        for v in self.vehicles:
-            if not v.alive:
-                continue
-            x = float(np.interp(v.s, v.rs, v.rx))
-            y = float(np.interp(v.s, v.rs, v.ry))
-            yaw = float(np.interp(v.s, v.rs, v.ryaw))
-            agents.append(
-                {
-                    "id": v.id,
-                    "cat": v.cat,
-                    "x": x,
-                    "y": y,
-                    "yaw": yaw,
-                    "size": (v.w, v.l, v.h),
-                    "speed": v.v,
-                    "ego": v.is_ego,
-                    "attr": "cycle.with_rider"
-                    if v.cat == "vehicle.motorcycle"
-                    else ("vehicle.moving" if v.v > 0.5 else "vehicle.stopped"),
-                }
-            )
-        for p in self.peds:
-            if not p.alive:
-                continue
-            i = min(int(np.searchsorted(p.s_arr, p.s, side="right")) - 1, len(p.s_arr) - 2)
-            i = max(i, 0)
-            f = (p.s - p.s_arr[i]) / max(p.s_arr[i + 1] - p.s_arr[i], 1e-6)
-            x, y = p.xy[i] + f * (p.xy[i + 1] - p.xy[i])
-            dx, dy = p.xy[i + 1] - p.xy[i]
-            walking = not p.standing and not (p.crossing is not None and abs(p.s - p.s_curb) < 1e-6)
-            agents.append(
-                {
-                    "id": p.id,
-                    "cat": "human.pedestrian.adult",
-                    "x": float(x),
-                    "y": float(y),
-                    "yaw": math.atan2(dy, dx),
-                    "size": (0.65, 0.7, 1.75),
-                    "speed": p.speed if walking else 0.0,
-                    "ego": False,
-                    "attr": "pedestrian.moving" if walking else "pedestrian.standing",
-                }
-            )
+        agents = [vehicle_record(v) for v in self.vehicles if v.alive]
+        agents += [pedestrian_record(p) for p in self.peds if p.alive]
         for s in self.static:
             agents.append({**s, "speed": 0.0, "ego": False})
         signals = {}
@@ -795,3 +503,18 @@ class Scene:
 
 def simulate_scene(wm: WorldMap, cfg: SimConfig) -> dict:
     return Scene(wm, cfg).run()
+
+
+__all__ = [
+    "VIOLATION_KINDS",
+    "SimConfig",
+    "Scene",
+    "simulate_scene",
+    # moved to agents.py / junction_control.py, importable from here as before the split
+    "VEHICLE_TYPES",
+    "JEvent",
+    "CEvent",
+    "Vehicle",
+    "Pedestrian",
+    "Signals",
+]
