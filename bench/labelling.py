@@ -116,8 +116,8 @@ def bench_rules(dataroot: str, n_samples: int, k: int, batch: int = 64) -> dict:
     contexts in the same run. The confined cost is CPU time: this process's (packing,
     validation) plus the rule processes' (unpacking, the rules)."""
     from pipeline.confine import RuleExecutor
+    from pipeline.devkit import load_devkit
     from pipeline.labelling.anchors import cover_exactly_k
-    from pipeline.labelling.devkit import load_devkit
     from pipeline.labelling.samples import collect_samples
     from pipeline.rulekit.context import ContextBuilder
     from pipeline.rulekit.loader import DEFAULT_RULES_DIR, load_rules

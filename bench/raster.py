@@ -35,15 +35,14 @@ def _timed(render, toks) -> tuple[float, float]:
 
 
 def bench(dataroot: str, version: str, n_samples: int, reps: int, presets=PRESETS) -> dict:
-    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
-
-    from pipeline.labelling.devkit import load_devkit
+    from pipeline.devkit import load_devkit, prediction_split
     from pipeline.labelling.fast_raster import FastRasterizer
-    from pipeline.labelling.raster import DevkitRasterizer, get_preset
+    from pipeline.labelling.raster import DevkitRasterizer
+    from pipeline.labelling.raster_config import get_preset
 
     _, helper = load_devkit(dataroot, version)
     splits = ("mini_train", "mini_val") if version == "v1.0-mini" else ("train", "val")
-    toks = [t for s in splits for t in get_prediction_challenge_split(s, dataroot=dataroot)]
+    toks = [t for s in splits for t in prediction_split(s, dataroot)]
     toks = [tuple(t.split("_")) for t in toks[:: max(1, len(toks) // n_samples)][:n_samples]]
     out = {"n": len(toks)}
     for preset in presets:

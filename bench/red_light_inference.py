@@ -60,17 +60,15 @@ class Counts:
 
 
 def evaluate(dataroot: Path, version: str) -> tuple[dict[str, Counts], dict, float]:
-    from nuscenes import NuScenes
-    from nuscenes.prediction import PredictHelper
-
+    from pipeline.devkit import load_devkit
     from pipeline.rulekit.context import ContextBuilder
 
     phases_path = dataroot / "shift_world" / "signal_phases.json"
     if not phases_path.is_file():
         raise SystemExit(f"{phases_path} not found: this benchmark needs a generated world (shift-label world --out DIR)")
     phases: dict[str, dict[str, str]] = json.loads(phases_path.read_text())
-    nusc = NuScenes(version, dataroot=str(dataroot), verbose=False)
-    builder = ContextBuilder(nusc, PredictHelper(nusc))
+    nusc, helper = load_devkit(dataroot, version)
+    builder = ContextBuilder(nusc, helper)
     counts: dict[str, Counts] = defaultdict(Counts)
     evidence = defaultdict(lambda: [0, 0])  # kind -> [inferred red by it, of which hidden red]
     t0 = time.perf_counter()

@@ -56,7 +56,7 @@ class World:
     """The devkit plus the world's hidden truth, with small lookups the diagnostics need."""
 
     def __init__(self, dataroot: Path, version: str):
-        from pipeline.labelling.devkit import load_devkit
+        from pipeline.devkit import load_devkit
         from pipeline.rulekit.context import ContextBuilder
 
         self.nusc, self.helper = load_devkit(str(dataroot), version)

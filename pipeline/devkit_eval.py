@@ -118,14 +118,11 @@ def score_predictions(predictions: str | Path, dataroot: str | Path, version: st
         raise DevkitEvalError(f"no nuScenes tables at {root / version}: pass --dataroot (the folder holding "
                               f"{version}/ and maps/) and --version of the dataset the predictions are for")
     records = _read_predictions(path)
-    from pipeline import devkit_compat
-
-    devkit_compat.apply()
-    from nuscenes import NuScenes
     from nuscenes.eval.prediction.compute_metrics import compute_metrics
-    from nuscenes.prediction import PredictHelper
 
-    helper = PredictHelper(NuScenes(version=version, dataroot=str(root), verbose=False))
+    from pipeline.devkit import load_devkit
+
+    _, helper = load_devkit(root, version)
     tokens = {(r["instance"], r["sample"]) for r in records}
     known = {(a["instance_token"], a["sample_token"]) for a in helper.data.sample_annotation}
     missing = sorted(tokens - known)

@@ -52,7 +52,7 @@ class PredictionInput:
 
 
 def _raster_config(raster):
-    from pipeline.labelling.raster import RasterConfig
+    from pipeline.labelling.raster_config import RasterConfig
 
     if isinstance(raster, RasterConfig):
         return raster
@@ -70,11 +70,11 @@ def _raster_config(raster):
 
 def prediction_input(dataroot: str, version: str, tokens: Sequence[str], *, raster) -> PredictionInput:
     """The model input of ``tokens`` on ``dataroot`` (see the module docstring); ``raster`` is a
-    :class:`~pipeline.labelling.raster.RasterConfig` or the ``raster`` dict of a dataset manifest."""
+    :class:`~pipeline.labelling.raster_config.RasterConfig` or the ``raster`` dict of a dataset manifest."""
     from nuscenes.eval.common.utils import quaternion_yaw
     from pyquaternion import Quaternion
 
-    from pipeline.labelling.devkit import load_devkit
+    from pipeline.devkit import load_devkit
     from pipeline.labelling.raster import make_rasterizer
     from pipeline.labelling.samples import sanitize_state
 

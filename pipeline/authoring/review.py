@@ -45,9 +45,9 @@ from pipeline.authoring.static_check import errors
 from pipeline.authoring.trial import TrialWorld
 from pipeline.authoring.workspace import DEFAULT_DATAROOT, DEFAULT_VERSION, Workspace, ensure_world
 from pipeline.confine import escape_text
+from pipeline.rulekit.rule_sets import KNOWN_RULE_SETS, NEW_RULE_SET, UnknownRuleSet, check_rule_set
 
 REVIEWABLE = ("pending", "failed")
-DEFAULT_RULE_SET = "generated"
 #: The trial every approval re-runs (``GenerateConfig``'s defaults): not taken from the
 #: editable record, so a record cannot shrink it.
 APPROVAL_SCENES, APPROVAL_PER_SCENE = GenerateConfig.trial_scenes, GenerateConfig.trial_per_scene
@@ -136,6 +136,15 @@ def full_check(code: str, world: TrialWorld, rules_dir: Path,
     return findings, trial, checks_passed(code, [f.to_dict() for f in findings], trial)
 
 
+def _known_set(name: str, flag: str) -> str:
+    """``name`` if it is a known rule set (:func:`~pipeline.rulekit.rule_sets.check_rule_set`),
+    else ReviewError naming the known sets (the CLI: one ``error:`` line, exit 2)."""
+    try:
+        return check_rule_set(name)
+    except UnknownRuleSet as exc:
+        raise ReviewError(f"{flag}: {exc}; nothing approved") from None
+
+
 def _failure(findings: list, trial: dict) -> str:
     bad = errors(findings)
     head = "; ".join(escape_text(str(f)) for f in bad[:4]) or "no error findings"
@@ -154,13 +163,16 @@ def approve(store: CandidateStore, ws: Workspace, cid: str, *, reviewer: str,
     ``candidate.py`` read once now; with ``expect_sha256`` (what `review` showed) they must
     match it. The static check and the trial are re-run on exactly these bytes, and exactly
     these bytes are written and signed, with ``rule_text`` (the text the interactive review
-    displayed; default the record's). Raises ReviewError (nothing written) otherwise.
+    displayed; default the record's) and ``rule_set`` (a known set,
+    :mod:`pipeline.rulekit.rule_sets`; default :data:`~pipeline.rulekit.rule_sets.NEW_RULE_SET`,
+    refused before any check when unknown). Raises ReviewError (nothing written) otherwise.
     """
     from pipeline.rulekit.loader import RULE_ID_PATTERN, load_rules, write_rule
 
     c = store.load(cid)
     if c.status not in REVIEWABLE:
         raise ReviewError(f"candidate {cid} is already {c.status}; nothing to approve")
+    rset = _known_set(rule_set, "--rule-set") if rule_set is not None else NEW_RULE_SET
     if code is None:
         data, digest = store.read_code(cid)
     else:
@@ -193,7 +205,7 @@ def approve(store: CandidateStore, ws: Workspace, cid: str, *, reviewer: str,
                           f"`shift-rules review {cid}` (edit) or reject it")
     meta = {
         "text": rule_text if rule_text is not None else c.rule_text,
-        "rule_set": rule_set or DEFAULT_RULE_SET,
+        "rule_set": rset,
         "provenance": {
             "source": "llm",
             "author": f"{c.llm.get('model', '?')} via shift-rules generate",
@@ -262,6 +274,18 @@ def _rules_except(rules_dir: Path, rule_id: str, into: Path) -> Path:
     return out
 
 
+def _pin_set(name: str, recorded_in: str | None) -> str:
+    """The rule set a pin writes: a known set, else PinError naming the known sets (``recorded_in``:
+    the .toml it came from, when not from --rule-set)."""
+    try:
+        return check_rule_set(name)
+    except UnknownRuleSet as exc:
+        if recorded_in:
+            raise PinError(f"{recorded_in} records an {exc}; pass --rule-set SET to put the rule in "
+                           "one; nothing pinned") from None
+        raise PinError(f"--rule-set: {exc}; nothing pinned") from None
+
+
 def pin_rule(ws: Workspace, rule_id: str, *, reviewer: str, text: str | None = None,
              rule_set: str | None = None, author: str | None = None,
              limits: SandboxLimits | None = None, dataroot: Path | None = None,
@@ -270,7 +294,9 @@ def pin_rule(ws: Workspace, rule_id: str, *, reviewer: str, text: str | None = N
 
     The ``.py`` bytes are read once; the static check and the sandboxed trial run on them (the
     same ``check_and_trial`` as for candidates); on success exactly those bytes are signed and
-    pinned. A rule without a ``.toml`` (written by hand) needs ``text`` and ``rule_set``. A
+    pinned. A rule without a ``.toml`` (written by hand) needs ``text`` and ``rule_set``; the
+    rule set must be a known one (:mod:`pipeline.rulekit.rule_sets`), checked before anything
+    runs (an existing ``.toml`` in an unknown set needs ``rule_set``). A
     rule whose bytes, text and rule set are already approved under a trusted key is left
     untouched (not rewritten). Returns ``{"status": "unchanged"|"pinned"|"new", "sha256",
     "previous_sha256", "reason"}``; raises PinError (nothing written) otherwise.
@@ -303,7 +329,8 @@ def pin_rule(ws: Workspace, rule_id: str, *, reviewer: str, text: str | None = N
         except RuleIntegrityError as exc:
             raise PinError(f"{exc} (to pin it as a new rule, remove {toml_path.name} and pass "
                            "--text and --rule-set)") from exc
-        new_text, new_set = text or meta["text"], rule_set or meta["rule_set"]
+        new_text = text or meta["text"]
+        new_set = _pin_set(rule_set or meta["rule_set"], toml_path.name if rule_set is None else None)
         reason = "edited"
         if digest == meta["sha256"] and (new_text, new_set) == (meta["text"], meta["rule_set"]):
             try:
@@ -322,7 +349,7 @@ def pin_rule(ws: Workspace, rule_id: str, *, reviewer: str, text: str | None = N
         if not (text and text.strip()) or not (rule_set and rule_set.strip()):
             raise PinError(f"{py_path.name} has no {toml_path.name} yet: a new rule needs "
                            "--text \"<the rule in words>\" and --rule-set SET")
-        new_text, new_set = text.strip(), rule_set.strip()
+        new_text, new_set = text.strip(), _pin_set(rule_set, None)
         prov = {"source": "hand-written", "author": author or reviewer, "approved_by": reviewer}
         status, reason = "new", "new rule"
     code = _decode(data, str(py_path))
@@ -464,7 +491,8 @@ def interactive(console: Console, store: CandidateStore, ws: Workspace,
                 if choice == "a":
                     who = Prompt.ask("reviewer", default=default_reviewer(), console=console)
                     rid = Prompt.ask("rule id", default=default_rule_id(c), console=console)
-                    rset = Prompt.ask("rule set", default=DEFAULT_RULE_SET, console=console)
+                    rset = Prompt.ask("rule set", choices=list(KNOWN_RULE_SETS), default=NEW_RULE_SET,
+                                      console=console)
                     path = approve(store, ws, c.id, reviewer=who, rule_id=rid, rule_set=rset,
                                    code=shown, rule_text=c.rule_text, limits=limits)
                     console.print(f"[green]approved[/green]: wrote {safe_markup(path)} (sha256 "

@@ -78,15 +78,11 @@ class TrialWorld:
         self._built: tuple[list[TrialSample], list] | None = None
 
     def _load(self):
-        from nuscenes import NuScenes
-        from nuscenes.eval.prediction.splits import get_prediction_challenge_split
-        from nuscenes.prediction import PredictHelper
-
+        from pipeline.devkit import load_devkit, prediction_split
         from pipeline.rulekit.context import ContextBuilder
 
-        nusc = NuScenes(version=self.version, dataroot=str(self.dataroot), verbose=False)
-        helper = PredictHelper(nusc)
-        tokens = get_prediction_challenge_split(self.split, dataroot=str(self.dataroot))
+        nusc, helper = load_devkit(self.dataroot, self.version)
+        tokens = prediction_split(self.split, self.dataroot)
         by_scene: dict[str, list[tuple[int, str, str]]] = defaultdict(list)
         for tok in tokens:
             inst, samp = tok.split("_")

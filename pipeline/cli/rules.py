@@ -35,6 +35,7 @@ try:
     from rich.console import Console
 
     from pipeline.cli.oneline import HeldStartTyper
+    from pipeline.rulekit.rule_sets import NEW_RULE_SET, known_sets_text
 finally:
     _sigint.release()
 
@@ -234,7 +235,7 @@ def review(
     reason: str | None = typer.Option(None, "--reason", help="Why the candidate is rejected."),
     reviewer: str | None = typer.Option(None, "--reviewer", help="Who approves (default: $SHIFT_REVIEWER or the login name)."),
     rule_id: str | None = typer.Option(None, "--rule-id", help="File name of the approved rule (default: from the rule text)."),
-    rule_set: str | None = typer.Option(None, "--rule-set", help="Rule set of the approved rule (default: generated)."),
+    rule_set: str | None = typer.Option(None, "--rule-set", help=f"Rule set of the approved rule: {known_sets_text()} (default: {NEW_RULE_SET}, a newly authored rule; part of the unified prior). Another name is refused."),
     replace: bool = typer.Option(False, "--replace", help="Allow approving over an existing rule file."),
     recheck_: bool = typer.Option(False, "--recheck", help="Re-run the checks and the trial on candidate.py (after an edit)."),
     dataroot: Path | None = typer.Option(None, "--dataroot", help="Trial world for --recheck (default: the one the candidate used) and --approve (default: the embedded world)."),
@@ -370,7 +371,7 @@ def pin(
     rule_id: str = typer.Argument(..., help="Id of a rule in rules/ (rules/<id>.py) edited or written by hand."),
     reviewer: str = typer.Option(..., "--reviewer", help="Who reviewed the source (recorded as approved_by)."),
     text: str | None = typer.Option(None, "--text", help="The rule in words (required for a new rule without a .toml; replaces the recorded one otherwise)."),
-    rule_set: str | None = typer.Option(None, "--rule-set", help="Rule set, e.g. stop or drivability (required for a new rule)."),
+    rule_set: str | None = typer.Option(None, "--rule-set", help=f"Rule set: {known_sets_text()} (required for a new rule; replaces the recorded one otherwise). Another name is refused."),
     author: str | None = typer.Option(None, "--author", help="Author of a new rule (default: the reviewer)."),
     dataroot: Path | None = typer.Option(None, "--dataroot", help="Trial world (default: the embedded one, generated if missing)."),
     version: str | None = typer.Option(None, "--version", help="Table version for --dataroot."),

@@ -30,9 +30,10 @@ from pipeline.labelling.manifest import (
     utc_now,
 )
 from pipeline.labelling.plan import BuildConfig
-from pipeline.labelling.raster import RasterConfig
+from pipeline.labelling.raster_config import RasterConfig
 from pipeline.labelling.samples import Failure, failures_table
-from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION, RULE_SETS, labels_part_path
+from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION, labels_part_path
+from pipeline.rulekit.rule_sets import group_rule_ids
 
 
 @dataclass
@@ -53,10 +54,21 @@ class AssemblyInputs:
     t_start: float  # time.perf_counter() when the build started
 
 
-def read_manifest(ds_dir: Path) -> dict:
-    """The manifest of a published dataset, with the fix for a broken one."""
-    return read_dataset_manifest(ds_dir, f"delete {ds_dir} and re-run the same command (it is re-assembled "
-                                         f"from {ds_dir.parent / 'cache'})")
+def read_manifest(ds_dir: Path, rules: list | None = None) -> dict:
+    """The manifest of a published dataset, with the fix for a broken one. With ``rules`` (the
+    selected rules of this build), a manifest whose ``rule_sets`` differ from
+    :func:`~pipeline.rulekit.rule_sets.group_rule_ids` of them is refused: the dataset id covers
+    the rules' code, not their sets, so a rule re-pinned into another set (same bytes) would
+    otherwise keep training on its old set."""
+    fix = f"delete {ds_dir} and re-run the same command (it is re-assembled from {ds_dir.parent / 'cache'})"
+    manifest = read_dataset_manifest(ds_dir, fix)
+    if rules is not None and manifest.get("rule_sets") != group_rule_ids(rules):
+        was = {r.get("id"): r.get("rule_set") for r in manifest.get("rules", []) if isinstance(r, dict)}
+        moved = [f"{r.id} {was.get(r.id)!r} -> {r.rule_set!r}" for r in rules if was.get(r.id) != r.rule_set]
+        raise BuildError(f"{ds_dir} was published with other rule sets than the rules now have "
+                         f"({', '.join(moved) or 'the grouping differs'}); the labels are the same, only "
+                         f"manifest.json is stale: {fix}; no rule is relabelled")
+    return manifest
 
 
 def assemble(inp: AssemblyInputs) -> dict:
@@ -105,7 +117,7 @@ def _assemble_into(tmp: Path, inp: AssemblyInputs) -> dict:
         "input_hashes": {"tables": inp.identity["tables"], "maps": inp.identity["maps"]},
         "anchors": {k: v for k, v in inp.aset.meta().items()},
         "rules": [{"id": r.id, "sha256": r.sha256, "rule_set": r.rule_set} for r in rules],
-        "rule_sets": _rule_sets(rules),
+        "rule_sets": group_rule_ids(rules),  # the known sets first (pipeline.rulekit.rule_sets)
         "raster": inp.raster.as_dict(),
         "counts": {
             "samples": {role: roles.count(role) for role in ("train", "val", "test")},
@@ -158,14 +170,6 @@ def _check_rule_failures(cfg: BuildConfig, rules, failures: list[Failure], n_sam
             f"published; the finished chunks stay in {base_dir}. Fix the rule and re-approve it "
             "(`shift-rules pin <id> --reviewer NAME`), leave it out (--rules), or accept the gaps "
             "with a larger --max-rule-failures")
-
-
-def _rule_sets(rules) -> dict[str, list[str]]:
-    """{rule_set: [rule ids]} of the selected rules, the paper's sets first (RULE_SETS order)."""
-    out: dict[str, list[str]] = {name: [] for name in RULE_SETS}
-    for r in rules:
-        out.setdefault(r.rule_set, []).append(r.id)
-    return {name: ids for name, ids in out.items() if ids}
 
 
 def _count(values: list[str]) -> dict[str, int]:

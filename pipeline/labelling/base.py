@@ -18,7 +18,7 @@ from pipeline.labelling.anchors import (
 from pipeline.labelling.cache import write_parquet_atomic
 from pipeline.labelling.manifest import BuildError, atomic_write_json, utc_now
 from pipeline.labelling.plan import BuildConfig
-from pipeline.labelling.raster import RasterConfig
+from pipeline.labelling.raster_config import RasterConfig
 from pipeline.labelling.samples import VERSION_SPLITS, collect_samples, failures_table
 from pipeline.labelling.schema import SAMPLES_SCHEMA, raster_file_name
 

@@ -53,7 +53,7 @@ import numpy as np
 import shapely
 import shapely.affinity
 
-from pipeline.labelling.raster import RasterConfig
+from pipeline.labelling.raster_config import RasterConfig
 
 #: StaticLayerRasterizer's defaults (the test checks they still are).
 LAYER_NAMES: tuple[str, ...] = ("drivable_area", "ped_crossing", "walkway")
@@ -415,9 +415,9 @@ class FastRasterizer:
     def map_geometry(self, map_name: str) -> MapGeometry:
         geom = self._maps.get(map_name)
         if geom is None:
-            from nuscenes.map_expansion.map_api import NuScenesMap
+            from pipeline.devkit import load_map
 
-            nusc_map = NuScenesMap(dataroot=self.helper.data.dataroot, map_name=map_name)
+            nusc_map = load_map(self.helper.data.dataroot, map_name)
             geom = self._maps[map_name] = MapGeometry.from_nusc_map(nusc_map)
         return geom
 

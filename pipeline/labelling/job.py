@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
+from pipeline.devkit import load_devkit
 from pipeline.labelling.anchors import AnchorSet, read_anchors
 from pipeline.labelling.assembly import AssemblyInputs, assemble, read_manifest
 from pipeline.labelling.base import build_base
@@ -60,7 +61,6 @@ from pipeline.labelling.cache import (
     rule_cache_dir,
 )
 from pipeline.labelling.cache import write_npy_atomic as _write_npy_atomic  # noqa: F401 (a test hook)
-from pipeline.labelling.devkit import load_devkit
 from pipeline.labelling.executor import _drop_heartbeat_error, make_executor  # noqa: F401 (a test hook)
 from pipeline.labelling.executor import warm_workers as _warm_workers  # noqa: F401 (a test hook)
 from pipeline.labelling.manifest import (
@@ -81,7 +81,7 @@ from pipeline.labelling.plan import (
     plan_chunks,
     validate_inputs,
 )
-from pipeline.labelling.raster import RasterConfig, get_preset
+from pipeline.labelling.raster_config import RasterConfig, get_preset
 from pipeline.labelling.worker import (  # noqa: F401 (_WORKER_STATE: a test hook)
     _WORKER_STATE,
     ChunkSpec,
@@ -97,7 +97,7 @@ from pipeline.progress import counting_progress
 # underscored test hooks keep the names they had when everything lived in this module.
 __all__ = [
     "DEFAULT_CHUNK_SIZE", "BuildConfig", "BuildError", "BuildResult", "ChunkSpec", "WorkerState", "build",
-    "build_lock", "close_rule_processes", "default_rules_dir", "label_part", "labels_table", "load_devkit",
+    "build_lock", "close_rule_processes", "default_rules_dir", "label_part", "labels_table",
     "marker_of", "raster_part", "rule_cache_dir", "run_chunk", "warm_worker",
 ]
 
@@ -177,8 +177,9 @@ def _build_locked(cfg: BuildConfig, validated: ValidatedInputs, raster: RasterCo
     ds_id = dataset_id(identity, aset.sha256, [(r.id, r.sha256) for r in rules], raster.as_dict())
     ds_dir = out / ds_id
     if (ds_dir / "manifest.json").exists():
+        published = read_manifest(ds_dir, rules)  # refused if a rule has changed its set since
         _say(cfg, f"{ds_id} is already built")
-        return BuildResult(ds_dir, ds_id, read_manifest(ds_dir))
+        return BuildResult(ds_dir, ds_id, published)
 
     pending, skipped, layout = plan_chunks(samples, cfg, dataroot, rules_dir, base_dir, rules, raster)
     n_pending = sum(len(s.tokens) for s in pending)

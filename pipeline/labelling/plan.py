@@ -14,7 +14,7 @@ import pyarrow as pa
 
 from pipeline.labelling.cache import label_part, part_done, raster_part
 from pipeline.labelling.manifest import BuildError, canonical_hash
-from pipeline.labelling.raster import RasterConfig, get_preset
+from pipeline.labelling.raster_config import RasterConfig, get_preset
 from pipeline.labelling.samples import VERSION_SPLITS
 from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION
 from pipeline.labelling.worker import ChunkSpec

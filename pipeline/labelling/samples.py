@@ -137,11 +137,11 @@ def split_tokens(dataroot: str, version: str, limit: int | None = None) -> list[
     ``limit``: keep ``limit`` tokens of each split, evenly strided over the split's token list so
     that every scene (and the mini val scenes) stays represented (quick builds, tests, benches).
     """
-    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+    from pipeline.devkit import prediction_split
 
     out: list[tuple[str, str]] = []
     for split in VERSION_SPLITS[version]:
-        toks = get_prediction_challenge_split(split, dataroot=dataroot)
+        toks = prediction_split(split, dataroot)
         if limit:
             toks = toks[:: max(1, len(toks) // limit)][:limit]
         out += [(split, tok) for tok in toks]

@@ -10,11 +10,8 @@ import pyarrow as pa
 
 ARTIFACT_SCHEMA_VERSION = 1
 
-#: Rule sets of the paper; the unified label is the AND over all of them.
-RULE_SETS: dict[str, tuple[str, ...]] = {
-    "drivability": ("drivable_area",),
-    "stop": ("red_light", "right_of_way", "pedestrian_crossing"),
-}
+#: The rule sets (names, meaning, validation, the manifest's ``rule_sets`` grouping) are defined
+#: once, in :mod:`pipeline.rulekit.rule_sets`.
 
 SAMPLES_SCHEMA = pa.schema(
     [

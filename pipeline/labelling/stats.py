@@ -50,13 +50,39 @@ def _rows(con, sql: str) -> tuple[list[str], list[tuple]]:
     return [d[0] for d in cur.description], cur.fetchall()
 
 
+def _sql_text(value: str) -> str:
+    return "'" + str(value).replace("'", "''") + "'"
+
+
+def _set_rows(manifest: dict) -> str:
+    """UNION ALL clauses of the per-set rows of the informativeness table: one ``(set <name>)``
+    row per split for every rule set of the manifest (:func:`pipeline.rulekit.rule_sets.group_rule_ids`
+    wrote them, the known sets first)."""
+    sets = manifest.get("rule_sets")
+    if not isinstance(sets, dict):
+        return ""
+    out = []
+    for name, ids in sets.items():
+        if not isinstance(ids, list) or not ids:
+            continue
+        members = ", ".join(_sql_text(r) for r in ids)
+        out.append(f"""
+        UNION ALL
+        SELECT {_sql_text(f"(set {name})")} AS rule, split, count(*) AS samples, round(avg((NOT ok)::INT), 4)
+        FROM (SELECT split, sample_idx, bool_and(gt_ok) AS ok FROM g WHERE rule IN ({members})
+              GROUP BY split, sample_idx)
+        GROUP BY split""")
+    return "".join(out)
+
+
 def compute_stats(ds_dir: str | Path) -> dict[str, tuple[list[str], list[tuple]]]:
     """{table name: (column names, rows)} for the three questions of the issue (and a unified row).
 
     - compliance: share of compliant anchors per rule x split x city;
     - activity: share of samples where the rule rules out at least one anchor, per rule x split;
     - informativeness: share of samples whose ground-truth anchor violates the rule (and the
-      unified label, the AND over all rules), per rule x split.
+      unified label, the AND over all rules, and each rule set's label, the AND over its rules:
+      rows ``(set <name>)`` from the manifest's ``rule_sets``), per rule x split.
     """
     ds_dir = Path(ds_dir)
     con, manifest = _connect(ds_dir)
@@ -80,7 +106,7 @@ def compute_stats(ds_dir: str | Path) -> dict[str, tuple[list[str], list[tuple]]
     )
     out["informativeness"] = _rows(
         con,
-        """
+        f"""
         WITH g AS (
             SELECT l.rule, l.split, l.sample_idx, l.compliant[s.gt_class + 1] AS gt_ok
             FROM labels l JOIN samples s USING (sample_idx)
@@ -91,6 +117,7 @@ def compute_stats(ds_dir: str | Path) -> dict[str, tuple[list[str], list[tuple]]
         SELECT '(unified)' AS rule, split, count(*) AS samples, round(avg((NOT ok)::INT), 4)
         FROM (SELECT split, sample_idx, bool_and(gt_ok) AS ok FROM g GROUP BY split, sample_idx)
         GROUP BY split
+        {_set_rows(manifest)}
         ORDER BY 1, 2
         """,
     )

@@ -19,6 +19,7 @@ import numpy as np
 import pyarrow as pa
 
 from pipeline import sigint
+from pipeline.devkit import load_devkit
 from pipeline.labelling.anchors import read_anchors
 from pipeline.labelling.cache import (
     label_part,
@@ -27,9 +28,8 @@ from pipeline.labelling.cache import (
     write_npy_atomic,
     write_parquet_atomic,
 )
-from pipeline.labelling.devkit import load_devkit
 from pipeline.labelling.manifest import BuildError, canonical_hash
-from pipeline.labelling.raster import RasterConfig
+from pipeline.labelling.raster_config import RasterConfig
 from pipeline.labelling.samples import Failure
 from pipeline.labelling.schema import LABELS_SCHEMA
 

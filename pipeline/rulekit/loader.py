@@ -6,7 +6,8 @@ Format (shared with the LLM authoring tool, which writes the same on approval)::
                            ``def check(ctx: RuleContext) -> np.ndarray`` (bool [K])
     rules/<rule_id>.toml   id = "<rule_id>"
                            text = "<natural-language rule>"
-                           rule_set = "drivability" | "stop" | <other>
+                           rule_set = "drivability" | "stop" | "generated"
+                                      (pipeline.rulekit.rule_sets: the known sets)
                            sha256 = "<hex sha256 of the .py file bytes>"
                            [provenance]
                            source = "shipped" | "llm"
@@ -45,6 +46,7 @@ import numpy as np
 
 from pipeline.atomic import atomic_write_bytes
 from pipeline.rulekit.api import RuleContext
+from pipeline.rulekit.rule_sets import UnknownRuleSet, check_rule_set
 
 #: The repository's ``rules/`` directory (editable install / source checkout).
 DEFAULT_RULES_DIR: Path = Path(__file__).resolve().parents[2] / "rules"
@@ -52,7 +54,6 @@ DEFAULT_RULES_DIR: Path = Path(__file__).resolve().parents[2] / "rules"
 RULE_ID_PATTERN = re.compile(r"^[a-z][a-z0-9_]{0,63}$")
 REQUIRED_KEYS: tuple[str, ...] = ("id", "text", "rule_set", "sha256")
 REQUIRED_PROVENANCE: tuple[str, ...] = ("source", "author", "approved_by", "approved_at")
-KNOWN_RULE_SETS: tuple[str, ...] = ("drivability", "stop")
 FIX_HINT = ("re-approve it after the full checks with `shift-rules pin {rid} --reviewer NAME` "
             "(candidates: `shift-rules review`), or restore it (`git checkout rules/`)")
 
@@ -71,7 +72,8 @@ class LoadedRule:
     runs in a confined process (:mod:`pipeline.confine`); ``source`` is the verified bytes.
 
     Attributes:
-        id: rule id (file stem). text: the natural-language rule. rule_set: e.g. ``"stop"``.
+        id: rule id (file stem). text: the natural-language rule. rule_set: a known set
+        (:mod:`pipeline.rulekit.rule_sets`), e.g. ``"stop"``.
         sha256: hex digest of the ``.py`` bytes (verified at load). path: the ``.py`` file.
         source: the verified bytes. provenance: the ``[provenance]`` table.
         doc: the module docstring (semantics and known limits), read with ``ast`` (not run).
@@ -167,6 +169,12 @@ def load_rule(py_path: Path, *, keys: Mapping | None = None) -> LoadedRule:
             f"actual {actual}; the rule was changed after approval",
         )
     verify_approval(py_path, meta, keys)
+    try:
+        check_rule_set(meta["rule_set"])
+    except UnknownRuleSet as exc:
+        raise RuleIntegrityError(
+            f"rule file {toml_path}: {exc}; put it in a known set with `shift-rules pin {rule_id} "
+            "--reviewer NAME --rule-set SET` (it re-runs the full checks and signs the new set)") from None
     return LoadedRule(
         id=rule_id,
         text=meta["text"],
@@ -191,7 +199,8 @@ def load_rules(rules_dir: Path = DEFAULT_RULES_DIR, select: Sequence[str] | None
         FileNotFoundError: ``rules_dir`` does not exist.
         RuleIntegrityError: a selected rule is unknown, lacks or has corrupt metadata, has an id
             mismatch, its code hash differs from the pinned one, or its approval signature does
-            not verify under a trusted key (:mod:`pipeline.rulekit.trust`). An orphan ``.toml`` with no
+            not verify under a trusted key (:mod:`pipeline.rulekit.trust`), or its ``rule_set`` is not
+            a known set (:mod:`pipeline.rulekit.rule_sets`). An orphan ``.toml`` with no
             ``.py`` is refused too (a rule whose code went missing must not vanish silently).
     """
     rules_dir = Path(rules_dir)
@@ -217,15 +226,6 @@ def load_rules(rules_dir: Path = DEFAULT_RULES_DIR, select: Sequence[str] | None
 def registry(rules: Sequence[LoadedRule]) -> dict[str, LoadedRule]:
     """The rule registry: ``{rule.id: rule}`` in load order."""
     return {r.id: r for r in rules}
-
-
-def rule_sets(rules: Sequence[LoadedRule]) -> dict[str, list[str]]:
-    """``{rule_set: [rule ids]}``, plus ``"unified"`` = all rules (the conjunction of every set)."""
-    out: dict[str, list[str]] = {}
-    for r in rules:
-        out.setdefault(r.rule_set, []).append(r.id)
-    out["unified"] = [r.id for r in rules]
-    return out
 
 
 def run_rule(rule: LoadedRule, ctx: RuleContext) -> np.ndarray:
@@ -303,11 +303,12 @@ def write_rule(rules_dir: Path, rule_id: str, code: str | bytes, meta: Mapping, 
     missing = [k for k in REQUIRED_PROVENANCE if not prov.get(k)]
     if missing or not meta.get("text") or not meta.get("rule_set"):
         raise ValueError(f"rule metadata lacks {missing or ['text/rule_set']}")
+    rule_set = check_rule_set(meta["rule_set"])  # UnknownRuleSet (a ValueError) names the known sets
     first = (*REQUIRED_PROVENANCE, "model", "candidate_id")
     full = {
         "id": rule_id,
         "text": str(meta["text"]),
-        "rule_set": str(meta["rule_set"]),
+        "rule_set": rule_set,
         "sha256": hashlib.sha256(data).hexdigest(),
         "provenance": {k: prov[k] for k in first if k in prov}
         | {k: v for k, v in prov.items() if k not in first},

@@ -147,7 +147,7 @@ _LOCK = threading.Lock()
 def load_map_index(dataroot: str | Path, location: str) -> MapIndex:
     """The MapIndex of ``<dataroot>/maps/expansion/<location>.json``, built once per process
     (cache keyed by the resolved dataroot, the location and the JSON's mtime and size)."""
-    from nuscenes.map_expansion.map_api import NuScenesMap
+    from pipeline.devkit import load_map
 
     path = Path(dataroot).resolve() / "maps" / "expansion" / f"{location}.json"
     if not path.is_file():
@@ -157,7 +157,7 @@ def load_map_index(dataroot: str | Path, location: str) -> MapIndex:
     with _LOCK:
         if key not in _CACHE:
             try:
-                nusc_map = NuScenesMap(dataroot=str(Path(dataroot).resolve()), map_name=location)
+                nusc_map = load_map(Path(dataroot).resolve(), location)
             except Exception as exc:  # the devkit raises bare Exception / KeyError / JSON errors
                 raise MapFileError(
                     f"map expansion file {path} cannot be read by the devkit ({type(exc).__name__}: "

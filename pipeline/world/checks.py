@@ -63,7 +63,7 @@ def approaches(x: float, y: float, yaw: float, line_poly: Polygon) -> bool:
 def signal_passes(nusc, dataroot: str | Path, location: str = "boston-seaport") -> dict:
     """Vehicles whose box reaches a TRAFFIC_LIGHT stop line (first contact between two samples),
     counted by the hidden phase of that line's light at the earlier sample."""
-    from nuscenes.map_expansion.map_api import NuScenesMap
+    from pipeline.devkit import load_map
 
     side = Path(dataroot) / SIDE_DIR
     phases = json.loads((side / "signal_phases.json").read_text())
@@ -73,7 +73,7 @@ def signal_passes(nusc, dataroot: str | Path, location: str = "boston-seaport") 
         if v["kind"] in ("red_light", "amber_late")
         for s in v["sample_tokens"]
     }
-    nmap = NuScenesMap(str(dataroot), location)
+    nmap = load_map(dataroot, location)
     lines = [
         (sl, nmap.extract_polygon(sl["polygon_token"]))
         for sl in nmap.stop_line
@@ -167,11 +167,10 @@ def load_tracks(nusc) -> dict[str, dict]:
 def check_world(
     dataroot: str | Path, version: str = "v1.0-mini", max_scenes: int | None = None
 ) -> dict:
-    from nuscenes import NuScenes
-    from nuscenes.map_expansion.map_api import NuScenesMap
+    from pipeline.devkit import load_map, load_nuscenes
 
     dataroot = str(dataroot)
-    nusc = NuScenes(version, dataroot=dataroot, verbose=False)
+    nusc = load_nuscenes(dataroot, version)
     side = Path(dataroot) / SIDE_DIR
     violations = json.loads((side / "violations.json").read_text())
     viol_pairs = {(v["instance_token"], s) for v in violations for s in v["sample_tokens"]}
@@ -203,7 +202,7 @@ def check_world(
             break
         loc = sc["location"]
         if loc not in maps:
-            nm = NuScenesMap(dataroot, loc)
+            nm = load_map(dataroot, loc)
             maps[loc] = {
                 "stop": _map_polys(nm, "stop_line", "STOP_SIGN"),
                 "cross": [p for _, p in _map_polys(nm, "ped_crossing")],

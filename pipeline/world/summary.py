@@ -17,15 +17,14 @@ SPLITS = {"v1.0-mini": ("mini_train", "mini_val"), "v1.0-trainval": ("train", "t
 
 
 def summarize_world(dataroot: str | Path, version: str | None = None) -> dict:
-    from nuscenes import NuScenes
-    from nuscenes.eval.prediction.splits import get_prediction_challenge_split
+    from pipeline.devkit import load_nuscenes, prediction_split
 
     dataroot = Path(dataroot)
     if version is None:
         version = next((v for v in SPLITS if (dataroot / v).is_dir()), None)
         if version is None:
             raise FileNotFoundError(f"no v1.0-mini or v1.0-trainval tables under {dataroot}")
-    nusc = NuScenes(version, dataroot=str(dataroot), verbose=False)
+    nusc = load_nuscenes(dataroot, version)
     city_of_scene = {}
     for sc in nusc.scene:
         loc = nusc.get("log", sc["log_token"])["location"]
@@ -33,7 +32,7 @@ def summarize_world(dataroot: str | Path, version: str | None = None) -> dict:
     pred: dict[str, dict[str, int]] = {}
     for split in SPLITS.get(version, ()):
         c = Counter()
-        for token in get_prediction_challenge_split(split, str(dataroot)):
+        for token in prediction_split(split, dataroot):
             sample = nusc.get("sample", token.split("_")[1])
             c[city_of_scene[sample["scene_token"]]] += 1
         pred[split] = dict(c)

@@ -183,3 +183,30 @@ def test_show_warns_when_candidate_py_is_not_the_checked_code(workspace, pending
     r = invoke("review", pending, "--workspace", workspace)
     assert "differs from the code the findings and trial" in r.output
     assert shown_sha(r.output) == hashlib.sha256(OTHER.encode()).hexdigest()
+
+
+def _error_lines(output: str) -> list[str]:
+    return [line for line in output.splitlines() if line.startswith("error:")]
+
+
+def test_approve_refuses_an_unknown_rule_set_before_any_check(workspace, pending, monkeypatch):
+    """One `error:` line naming the known sets, exit 2; the checks never ran, nothing written."""
+    monkeypatch.setattr(review, "full_check", lambda *a, **k: pytest.fail("checks ran for an unknown set"))
+    before = sorted(p.name for p in (workspace / "rules").iterdir())
+    r = invoke("review", pending, "--approve", "--rule-id", "new_rule", "--rule-set", "speed",
+               "--workspace", workspace)
+    assert r.exit_code == 2, r.output
+    (line,) = _error_lines(r.output)
+    assert "unknown rule set 'speed'" in line and "drivability, stop, generated" in line
+    assert sorted(p.name for p in (workspace / "rules").iterdir()) == before
+    assert store(workspace).load(pending).status == "pending"
+
+
+def test_approve_without_a_rule_set_puts_the_rule_in_the_new_rule_set(workspace, pending):
+    from pipeline.rulekit.rule_sets import NEW_RULE_SET
+
+    r = invoke("review", pending, "--approve", "--rule-id", "new_rule", "--workspace", workspace)
+    assert r.exit_code == 0, r.output
+    (rule,) = load_rules(workspace / "rules", select=["new_rule"])
+    assert rule.rule_set == NEW_RULE_SET == "generated"
+    assert store(workspace).load(pending).rule["rule_set"] == "generated"

@@ -145,3 +145,67 @@ def test_pin_reapproves_a_hand_rehashed_rule(workspace: Path) -> None:
     assert res.exit_code == 0, res.output
     assert "re-approved" in res.output and "does not verify" in res.output
     load_rules(rules, select=["drivable_area"])
+
+
+def _error_lines(output: str) -> list[str]:
+    return [line for line in output.splitlines() if line.startswith("error:")]
+
+
+def test_pin_new_rule_refuses_an_unknown_rule_set_with_one_line(workspace: Path, monkeypatch) -> None:
+    """An unknown --rule-set: exit 2, one `error:` line naming the known sets, before any check."""
+    from pipeline.authoring import review
+
+    monkeypatch.setattr(review, "full_check", lambda *a, **k: pytest.fail("checks ran for an unknown set"))
+    rules = workspace / "rules"
+    (rules / "keep_on_road.py").write_text(GOOD_RULE)
+    for bad in ("speed", "unified", " "):
+        res = pin(workspace, "keep_on_road", "--reviewer", "dora", "--text", "Stay on the road.",
+                  "--rule-set", bad)
+        assert res.exit_code == 2, res.output
+        (line,) = _error_lines(res.output)
+        assert "drivability, stop, generated" in line or "--rule-set SET" in line, line
+        assert not (rules / "keep_on_road.toml").exists()
+    res = pin(workspace, "keep_on_road", "--reviewer", "dora", "--text", "x", "--rule-set", "speed")
+    assert "unknown rule set 'speed'" in res.output and "nothing pinned" in res.output
+
+
+def test_pin_new_rule_runs_the_static_check(workspace: Path) -> None:
+    """A brand-new rule (no .toml) gets the full checks too: the static check refuses it (exit 1)."""
+    rules = workspace / "rules"
+    (rules / "sneaky.py").write_text("import os\n\ndef check(ctx):\n    os.system('true')\n    return ctx.all_compliant()\n")
+    res = pin(workspace, "sneaky", "--reviewer", "dora", "--text", "x", "--rule-set", "stop")
+    assert res.exit_code == 1, res.output
+    assert "static checks" in res.output and not (rules / "sneaky.toml").exists()
+
+
+def test_pin_new_rule_in_the_new_rule_set_is_labelled_by_the_build_grouping(workspace: Path) -> None:
+    from pipeline.rulekit.rule_sets import group_rule_ids
+
+    rules = workspace / "rules"
+    (rules / "keep_on_road.py").write_text(GOOD_RULE)
+    res = pin(workspace, "keep_on_road", "--reviewer", "dora", "--text", "Stay on the road.",
+              "--rule-set", "generated")
+    assert res.exit_code == 0, res.output
+    sets = group_rule_ids(load_rules(rules))
+    assert list(sets) == ["drivability", "stop", "generated"] and sets["generated"] == ["keep_on_road"]
+
+
+def test_pin_moves_a_rule_approved_in_an_unknown_set_into_a_known_one(workspace: Path) -> None:
+    """A rule signed in a set that is no longer known: the loader refuses it; `pin` without
+    --rule-set refuses too (one line, exit 2), `pin --rule-set stop` re-checks and re-signs it."""
+    from tests.pipeline.rules.test_rule_sets import sign_into_set
+
+    rules = workspace / "rules"
+    sign_into_set(rules, "old_rule", "speed")
+    with pytest.raises(RuleIntegrityError, match="unknown rule set 'speed'"):
+        load_rules(rules, select=["old_rule"])
+    before = (rules / "old_rule.toml").read_bytes()
+    res = pin(workspace, "old_rule", "--reviewer", "erin")
+    assert res.exit_code == 2, res.output
+    (line,) = _error_lines(res.output)
+    assert "old_rule.toml records an unknown rule set 'speed'" in line and "drivability, stop, generated" in line
+    assert (rules / "old_rule.toml").read_bytes() == before
+    res = pin(workspace, "old_rule", "--reviewer", "erin", "--rule-set", "stop")
+    assert res.exit_code == 0, res.output
+    (rule,) = load_rules(rules, select=["old_rule"])
+    assert rule.rule_set == "stop" and rule.provenance["approved_by"] == "erin"

@@ -125,6 +125,64 @@ def test_stats_numbers_match_numpy(mini_artifacts):
     assert hit and hit[0][3] == pytest.approx(expect, abs=1e-4)
 
 
+def test_stats_rule_set_rows_are_the_and_over_each_manifest_set(mini_artifacts):
+    """`shift-label stats`: one ``(set <name>)`` row per split for every set of the manifest."""
+    from pipeline.labelling.stats import compute_stats
+
+    m = json.loads((mini_artifacts / "manifest.json").read_text())
+    gt = pq.read_table(mini_artifacts / "samples.parquet").column("gt_class").to_numpy()
+    labels = _labels(mini_artifacts)
+    _, rows = compute_stats(mini_artifacts)["informativeness"]
+    got = {(r[0], r[1]): (r[2], r[3]) for r in rows}
+    assert {name for name, _ in got if name.startswith("(set ")} == {f"(set {s})" for s in m["rule_sets"]}
+    for name, ids in m["rule_sets"].items():
+        for split in ("mini_train", "mini_val"):
+            ok: dict[int, bool] = {}
+            for rid in ids:
+                for idx, mask in labels.get((split, rid), {}).items():
+                    ok[idx] = ok.get(idx, True) and mask[gt[idx]]
+            n, rate = got[(f"(set {name})", split)]
+            assert n == len(ok) and rate == pytest.approx(np.mean([not v for v in ok.values()]), abs=1e-4)
+
+
+def test_a_new_rule_set_reaches_the_manifest_and_a_changed_set_is_never_served_stale(mini_world, tmp_path,
+                                                                                      monkeypatch):
+    """A rule approved in the new-rule set is grouped after the paper's sets; re-approving the same
+    bytes in another set keeps the dataset id (it hashes code, not sets), so the published
+    manifest is refused as stale (one line), and re-assembled without relabelling once deleted."""
+    from pipeline.rulekit.loader import write_rule
+    from pipeline.rulekit.rule_sets import NEW_RULE_SET
+
+    monkeypatch.setenv("SHIFT_KEYS_DIR", str(tmp_path.parent / f"{tmp_path.name}-keys"))
+    rules = tmp_path / "rules"
+    shutil.copytree(DEFAULT_RULES_DIR, rules)
+    code = '"""Every anchor complies."""\n\n\ndef check(ctx):\n    return ctx.all_compliant()\n'
+    prov = {"source": "hand-written", "author": "t", "approved_by": "t"}
+    write_rule(rules, "always_ok", code, {"text": "Anything goes.", "rule_set": NEW_RULE_SET, "provenance": prov})
+    out = tmp_path / "out"
+    first = build(_cfg(mini_world, out, rules_dir=str(rules)))
+    sets = first.manifest["rule_sets"]
+    assert list(sets) == ["drivability", "stop", "generated"] and sets["generated"] == ["always_ok"]
+    assert sets["stop"] == ["pedestrian_crossing", "red_light", "right_of_way"]
+    assert {"id": "always_ok", "rule_set": "generated"}.items() <= next(
+        r for r in first.manifest["rules"] if r["id"] == "always_ok").items()
+
+    write_rule(rules, "always_ok", code, {"text": "Anything goes.", "rule_set": "stop", "provenance": prov})
+    with pytest.raises(BuildError, match="always_ok 'generated' -> 'stop'") as e:
+        build(_cfg(mini_world, out, rules_dir=str(rules)))
+    assert f"delete {first.dataset_dir}" in str(e.value) and "\n" not in str(e.value)
+    before = _labels(first.dataset_dir)
+    shutil.rmtree(first.dataset_dir)
+    specs = []
+    real = job.run_chunk
+    monkeypatch.setattr(job, "run_chunk", lambda spec: (specs.append(spec), real(spec))[1])
+    second = build(_cfg(mini_world, out, rules_dir=str(rules)))
+    assert second.dataset_id == first.dataset_id and not specs  # nothing relabelled
+    assert second.manifest["rule_sets"] == {"drivability": ["drivable_area"],
+                                            "stop": ["always_ok", "pedestrian_crossing", "red_light", "right_of_way"]}
+    assert _labels(second.dataset_dir) == before
+
+
 def test_resume_after_a_kill_matches_a_clean_build(mini_world, quick_build, tmp_path, monkeypatch):
     clean, _ = quick_build
     out = tmp_path / "killed"

@@ -21,7 +21,8 @@ from pipeline.labelling.fast_raster import (
     box_corners,
     lane_colors,
 )
-from pipeline.labelling.raster import RENDERERS, DevkitRasterizer, get_preset, make_rasterizer
+from pipeline.labelling.raster import DevkitRasterizer, make_rasterizer
+from pipeline.labelling.raster_config import RENDERERS, get_preset
 
 WHITE, RED, CYAN = (255, 255, 255), (255, 0, 0), (0, 255, 255)
 
@@ -121,7 +122,7 @@ def test_box_corners_equal_cv2_boxpoints():
 
 @pytest.fixture(scope="module")
 def helper(mini_world):
-    from pipeline.labelling.job import load_devkit
+    from pipeline.devkit import load_devkit
 
     return load_devkit(str(mini_world), "v1.0-mini")[1]
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.labelling.raster import RASTER_PRESETS, DevkitRasterizer, get_preset
+from pipeline.labelling.raster import DevkitRasterizer
+from pipeline.labelling.raster_config import RASTER_PRESETS, get_preset
 
 
 def test_presets_cover_the_paper_area():
@@ -19,7 +20,7 @@ def test_presets_cover_the_paper_area():
 
 @pytest.fixture(scope="module")
 def helper(mini_world):
-    from pipeline.labelling.job import load_devkit
+    from pipeline.devkit import load_devkit
 
     return load_devkit(str(mini_world), "v1.0-mini")[1]
 

@@ -16,12 +16,12 @@ from pipeline.rulekit.loader import (
     dumps_toml,
     load_rules,
     registry,
-    rule_sets,
     run_rule,
     sha256_file,
     write_rule,
 )
 from pipeline.rulekit.mapindex import map_index_from_geoms
+from pipeline.rulekit.rule_sets import group_rule_ids
 
 CODE = '''"""Anchors whose last point lies ahead of the agent comply."""
 import numpy as np
@@ -127,7 +127,7 @@ def test_shipped_rules_load_with_sets_and_label():
     rules = load_rules(DEFAULT_RULES_DIR)
     ids = [r.id for r in rules]
     assert set(ids) == {"drivable_area", "red_light", "right_of_way", "pedestrian_crossing"}
-    sets = rule_sets(rules)
+    sets = group_rule_ids(rules)
     assert sets["drivability"] == ["drivable_area"]
     assert sorted(sets["stop"]) == ["pedestrian_crossing", "red_light", "right_of_way"]
     assert all(r.provenance["source"] == "shipped" and r.doc for r in rules)

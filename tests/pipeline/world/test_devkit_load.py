@@ -134,9 +134,9 @@ def test_input_representation_draws_the_agent_red_at_the_centre_bottom(mini_worl
     from nuscenes.prediction.input_representation.interface import InputRepresentation
     from nuscenes.prediction.input_representation.static_layers import StaticLayerRasterizer
 
-    import pipeline.devkit_compat as compat
+    from pipeline.devkit import apply_shims
 
-    compat.apply()
+    apply_shims()
     helper = PredictHelper(nusc)
     rep = InputRepresentation(
         StaticLayerRasterizer(helper),
