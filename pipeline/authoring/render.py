@@ -20,22 +20,15 @@ _LAYER_STYLE = {  # layer: (face colour, edge colour, z-order)
 
 
 def _draw_polys(ax, geoms, face, edge, z, alpha=1.0):
-    """Polygons with their holes (a compound path; drivable areas are rings around blocks)."""
-    from matplotlib.patches import PathPatch
-    from matplotlib.path import Path as MPath
+    """Polygons with their holes (drivable areas are rings around blocks), drawn by the one
+    shapely-to-matplotlib converter (:func:`pipeline.devkit.polygon_patch`)."""
+    from pipeline.devkit import polygon_patch
 
     for g in geoms:
         for p in getattr(g, "geoms", [g]):
             if p.is_empty or p.geom_type != "Polygon":
                 continue
-            verts, codes = [], []
-            for ring in (p.exterior, *p.interiors):
-                xy = np.asarray(ring.coords)[:, :2]
-                verts.append(xy)
-                codes += [MPath.MOVETO] + [MPath.LINETO] * (len(xy) - 2) + [MPath.CLOSEPOLY]
-            patch = PathPatch(MPath(np.concatenate(verts), codes), facecolor=face, edgecolor=edge,
-                              linewidth=0.6, zorder=z, alpha=alpha)
-            ax.add_patch(patch)
+            ax.add_patch(polygon_patch(p, facecolor=face, edgecolor=edge, linewidth=0.6, zorder=z, alpha=alpha))
 
 
 def render_trial_png(ctx, compliant: np.ndarray, path: Path, title: str = "",
