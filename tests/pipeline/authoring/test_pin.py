@@ -193,7 +193,7 @@ def test_pin_new_rule_in_the_new_rule_set_is_labelled_by_the_build_grouping(work
 def test_pin_moves_a_rule_approved_in_an_unknown_set_into_a_known_one(workspace: Path) -> None:
     """A rule signed in a set that is no longer known: the loader refuses it; `pin` without
     --rule-set refuses too (one line, exit 2), `pin --rule-set stop` re-checks and re-signs it."""
-    from tests.pipeline.rules.test_rule_sets import sign_into_set
+    from tests.pipeline.rulekit.test_rule_sets import sign_into_set
 
     rules = workspace / "rules"
     sign_into_set(rules, "old_rule", "speed")

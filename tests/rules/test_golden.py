@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from pipeline.rulekit.loader import DEFAULT_RULES_DIR, load_rules, run_rule
-from tests.pipeline.rules.golden_scenes import load_scene, scene_paths
+from tests.rules.golden_scenes import load_scene, scene_paths
 
 RULES = {r.id: r for r in load_rules(DEFAULT_RULES_DIR)}
 SCENES = scene_paths()
