@@ -23,9 +23,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model.api import Batch  # noqa: E402
+from model.builders import build_model  # noqa: E402
 from model.config import load_config  # noqa: E402
 from model.losses import anchor_nll  # noqa: E402
-from model.train import Context, build_model  # noqa: E402
+from model.training.context import Context  # noqa: E402
 
 K, T = 415, 12
 

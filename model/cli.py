@@ -29,11 +29,39 @@ import os  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import typer  # noqa: E402
-from rich.console import Console  # noqa: E402
 from rich.markup import escape  # noqa: E402
 from typer.core import TyperGroup  # noqa: E402
 
-from model.config import MAX_SEED, MODELS, Config, ConfigError, available_presets, load_config  # noqa: E402
+# the heads register the models (MODELS, listed in the help texts below); they import torch
+import model.heads  # noqa: E402, F401
+from model.cli_options import (  # noqa: E402
+    ARTIFACTS_WHAT,
+    ROLES,
+    ArtifactsOpt,
+    DeviceOpt,
+    ModelOpt,
+    OutOpt,
+    PresetOpt,
+    PrintConfigOpt,
+    QuietOpt,
+    ResumeOpt,
+    SeedOpt,
+    SetOpt,
+    TensorboardOpt,
+    at_least,
+    check_seeds,
+    err,
+    fail,
+    max_jobs,
+    nonempty,
+    nonempty_path,
+    parse_seeds,
+    print_metrics,
+    progress_bar,
+    seed_check,
+    write_config,
+)
+from model.config import MODELS, Config, ConfigError, available_presets, load_config  # noqa: E402
 
 _report_held(_held)
 
@@ -50,7 +78,7 @@ def _preload() -> None:
         import model.predictor  # noqa: F401
         import model.priors  # noqa: F401
         import model.runtime  # noqa: F401
-        import model.train  # noqa: F401
+        import model.training.full  # noqa: F401 - and with it every training module
     finally:
         _report_held(held)
 
@@ -137,108 +165,10 @@ app = _App(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
-err = Console(stderr=True)
-
-
-def _nonempty(flag: str, what: str, path: bool = False):
-    """Typer parser: an empty (or blank) value of ``flag`` is a usage error naming the fix; the
-    path ``''`` would otherwise mean the current directory."""
-
-    def parse(value):
-        if isinstance(value, str) and not value.strip():
-            raise typer.BadParameter(f"empty{' (it would mean the current directory)' if path else ''}: pass {what}")
-        return value
-
-    return parse
-
-
-def _nonempty_path(flag: str, what: str):
-    check = _nonempty(flag, what, path=True)
-    return lambda value: value if value is None or isinstance(value, Path) else Path(check(value))
-
-
-_ARTIFACTS_WHAT = "the dataset dir written by `shift-label build` (it holds manifest.json)"
-ArtifactsOpt = typer.Option(..., "--artifacts", "-a", help="Dataset dir written by `shift-label build` (holds manifest.json).",
-                            parser=_nonempty("--artifacts", _ARTIFACTS_WHAT))
-OutOpt = typer.Option(..., "--out", "-o", help="Run directory to create (or resume).",
-                      parser=_nonempty_path("--out", "the run directory to create (--out . for the current one)"))
-ModelOpt = typer.Option("shift", "--model", "-m", help=f"One of: {', '.join(MODELS)}.")
-PresetOpt = typer.Option("cpu-small", "--preset", "-p", help="Preset name (cpu-small, smoke, paper; `shift-train presets`) or a .toml path.")
-SetOpt = typer.Option(None, "--set", "-s", help="Override, repeatable: section.key=value (e.g. stage2.lr=0.01).")
-
-
-def _at_least(low: int, flag: str, high: int | None = None, why: str = ""):
-    """Typer callback: an integer flag below ``low`` (or above ``high``) is one line + exit 2 (not
-    Click's usage box)."""
-
-    def check(value):
-        if value is not None and value < low:
-            _fail(f"{flag} must be >= {low}, got {value}")
-        if value is not None and high is not None and value > high:
-            _fail(f"{flag} must be <= {high}{why}, got {value}")
-        return value
-
-    return check
-
-
-def _seed_check(flag: str):
-    return _at_least(0, flag, MAX_SEED, " (2**32 - 1)")
-
-
-def _max_jobs() -> int:
-    return 4 * (os.cpu_count() or 1)
-
-
-def _parse_seeds(value: str) -> list[int]:
-    """``--seeds``: a count N (seeds 0..N-1) or comma-separated seeds; a bad value is one line + exit 2."""
-    text = (value or "").strip()
-    if text.lstrip("+-").isdigit() and "," not in text:
-        if int(text) < 1:
-            _fail(f"--seeds {value!r}: a count of seeds must be >= 1 (or pass a list, e.g. 0,1,2; the single seed 0 is 0,)")
-        if int(text) > 1000:
-            _fail(f"--seeds {value!r}: a count of seeds must be <= 1000 (or pass a list of seeds, e.g. 0,1,2)")
-        return list(range(int(text)))
-    try:
-        seeds = [int(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        _fail(f"--seeds {value!r}: expected a count (e.g. 3) or comma-separated integer seeds (e.g. 0,1,2)")
-    if not seeds:
-        _fail(f"--seeds {value!r}: no seed given; pass a count (e.g. 3) or seeds (e.g. 0,1,2)")
-    if min(seeds) < 0:
-        _fail(f"--seeds {value!r}: seeds must be >= 0")
-    if max(seeds) > MAX_SEED:
-        _fail(f"--seeds {value!r}: seeds must be <= {MAX_SEED} (2**32 - 1)")
-    if len(set(seeds)) != len(seeds):
-        _fail(f"--seeds {value!r}: a seed is repeated")
-    return seeds
-
-
-def _check_seeds(value: str) -> str:
-    _parse_seeds(value)
-    return value
-
-
-SeedOpt = typer.Option(None, "--seed", help="Random seed (run.seed, 0 .. 2**32 - 1).", callback=_seed_check("--seed"))
-DeviceOpt = typer.Option(None, "--device", help="auto | cpu | cuda[:N] (run.device).")
-ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run from its last checkpoint.")
-QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars.")
-TensorboardOpt = typer.Option(False, "--tensorboard", help="Also log the training curves for TensorBoard "
-                              "(run.tensorboard): OUT/<stage>/tensorboard; needs the tensorboard package.")
-PrintConfigOpt = typer.Option(False, "--print-config", help="Print the resolved config (preset + --set, as TOML) "
-                              "on stdout and exit without training.")
-
-
-_ROLES = ("train", "val", "test")
-
-
-def _fail(msg: str) -> None:
-    # messages hold [n, H, W, 3], [enforce fail ...]: escaped, not taken as markup
-    err.print(f"[bold red]error:[/] {escape(msg)}", highlight=False, soft_wrap=True)
-    raise typer.Exit(2)
 
 
 def _known_errors() -> tuple[type[BaseException], ...]:
-    from model.train import TrainingError
+    from model.training.errors import TrainingError
 
     errors: tuple[type[BaseException], ...] = (ConfigError, TrainingError, FileNotFoundError)
     from model.data import ArtifactError  # manifest, schema version, invalid or unreadable files
@@ -265,7 +195,7 @@ def _config(preset: str, sets: list[str] | None, *, artifacts: str | None = None
     if quiet:
         overrides.append("run.progress=false")
     from model.runtime import resolve_device
-    from model.train import check_ranges  # negative epochs, batch size 0, lr <= 0, ...
+    from model.training.checks import check_ranges  # negative epochs, batch size 0, lr <= 0, ...
 
     cfg = check_ranges(load_config(preset, [*overrides, *(sets or [])]))
     resolve_device(cfg.run.device)  # a bogus --device is refused before --out is created
@@ -289,7 +219,7 @@ def _refuse_existing_run(out: Path, resume: bool) -> None:
     """Without --resume, training never goes over a run already in --out."""
     state = "" if resume else _run_state(out)
     if state:
-        _fail(f"--out {out} already holds {state}: pass --resume to continue it, or choose another --out "
+        fail(f"--out {out} already holds {state}: pass --resume to continue it, or choose another --out "
               f"(or delete {out}) to train from scratch")
 
 
@@ -332,9 +262,9 @@ def _guard(fn):
             if _interrupt_in_chain(e):  # Ctrl-C inside an import, re-raised as ImportError & co.
                 _interrupted("")
             if isinstance(e, _known_errors()):
-                _fail(str(e) if not isinstance(e, FileNotFoundError) else f"file not found: {e.filename or e}")
+                fail(str(e) if not isinstance(e, FileNotFoundError) else f"file not found: {e.filename or e}")
             if isinstance(e, OSError):  # any other IO failure: one line, not a traceback
-                _fail(f"{e.filename or 'I/O'}: {e.strerror or e}; check the path, the free space and the permissions "
+                fail(f"{e.filename or 'I/O'}: {e.strerror or e}; check the path, the free space and the permissions "
                       "(finished files are intact: re-run the same command with --resume)")
             raise
 
@@ -350,12 +280,12 @@ def stage1(
     tensorboard: bool = TensorboardOpt, print_config: bool = PrintConfigOpt,
 ) -> None:
     """Stage 1: learn the rule prior (multi-label rule compliance of every anchor); writes the prior to OUT/prior/."""
-    from model.train import run_stage1
+    from model.training.stage1 import run_stage1
 
     extra = ([f"stage1.mode={mode}"] if mode else []) + (["run.tensorboard=true"] if tensorboard else [])
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
     if print_config:
-        return _print_config(cfg)
+        return write_config(cfg)
     _refuse_existing_run(out, resume)
     path = run_stage1(cfg, out, resume=resume)
     err.print(f"prior written to {path}")
@@ -371,12 +301,12 @@ def stage2(
     quiet: bool = QuietOpt, tensorboard: bool = TensorboardOpt, print_config: bool = PrintConfigOpt,
 ) -> None:
     """Stage 2: train the posterior on the ground-truth anchors, regularised by --prior."""
-    from model.train import run_stage2
+    from model.training.stage2 import run_stage2
 
     extra = (["stage2.init_from_prior=false"] if from_scratch else []) + (["run.tensorboard=true"] if tensorboard else [])
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
     if print_config:
-        return _print_config(cfg)
+        return write_config(cfg)
     _refuse_existing_run(out, resume)
     res = run_stage2(cfg, out, prior, resume=resume)
     err.print(f"best epoch {res.best_epoch + 1}: val NLL {res.best_value:.4f}; run dir {out}")
@@ -393,17 +323,17 @@ def run(
 ) -> None:
     """Stage 1 (if the model uses rules) + stage 2 (+ evaluation) into one run directory."""
     from model.evaluate import evaluate_run
-    from model.train import run_full
+    from model.training.full import run_full
 
     extra = (["stage2.init_from_prior=false"] if from_scratch else []) + (["run.tensorboard=true"] if tensorboard else [])
     cfg = _config(preset, sets, artifacts=artifacts, model=model, seed=seed, device=device, quiet=quiet, extra=extra)
     if print_config:
-        return _print_config(cfg)
+        return write_config(cfg)
     _refuse_existing_run(out, resume)
     res, _ = run_full(cfg, out, resume=resume)
     err.print(f"best epoch {res.best_epoch + 1}: val NLL {res.best_value:.4f}")
     if evaluate and os.environ.get("RANK", "0") == "0":  # under torchrun: rank 0 only
-        _print_metrics(evaluate_run(out))
+        print_metrics(evaluate_run(out))
 
 
 @app.command("evaluate")
@@ -412,26 +342,26 @@ def evaluate_cmd(
     run_dir: Path = typer.Argument(..., help="A run directory of `shift-train run` / `stage2`."),
     role: str = typer.Option(None, "--role", help="train | val | test (default eval.role = test)."),
     figures: int = typer.Option(None, "--figures", help="Number of BEV figures (eval.n_qualitative, >= 0).",
-                                callback=_at_least(0, "--figures")),
+                                callback=at_least(0, "--figures")),
     artifacts: str = typer.Option(None, "--artifacts", "-a", help="Use another artifact dir (same anchors).",
-                                  parser=_nonempty("--artifacts", _ARTIFACTS_WHAT)),
+                                  parser=nonempty("--artifacts", ARTIFACTS_WHAT)),
     device: str = DeviceOpt,
     eval_seed: int = typer.Option(0, "--seed", help="Evaluation seed of the Monte-Carlo passes (recorded as eval_seed).",
-                                  callback=_seed_check("--seed")),
+                                  callback=seed_check("--seed")),
     batch_size: int = typer.Option(None, "--batch-size", help="Evaluation batch size (data.eval_batch_size); "
-                                   "the metrics do not depend on it.", callback=_at_least(1, "--batch-size")),
+                                   "the metrics do not depend on it.", callback=at_least(1, "--batch-size")),
     quiet: bool = QuietOpt,
     as_json: bool = typer.Option(False, "--json", help="Print metrics.json on stdout instead of a table."),
 ) -> None:
     """Score a trained run: metrics.json, per_sample.parquet, reliability diagram and BEV figures in RUN_DIR/eval/."""
     from model.evaluate import evaluate_run
 
-    if role is not None and role not in _ROLES:
-        raise ConfigError(f"--role {role!r}: choose one of {', '.join(_ROLES)}")
-    with _progress_bar(quiet, "evaluate") as bar:
+    if role is not None and role not in ROLES:
+        raise ConfigError(f"--role {role!r}: choose one of {', '.join(ROLES)}")
+    with progress_bar(quiet, "evaluate") as bar:
         metrics = evaluate_run(run_dir, role=role, n_qualitative=figures, device=device, artifacts=artifacts,
                                seed=eval_seed, batch_size=batch_size, progress=bar)
-    _print_metrics(metrics, as_json)
+    print_metrics(metrics, as_json)
 
 
 @app.command()
@@ -440,26 +370,26 @@ def experiment(
     name: str = typer.Argument(..., help="full | reduced | geo | ablation (the paper's Tables I-IV), or all (the four in turn, + OUT/index.md)."),
     artifacts: str = ArtifactsOpt,
     out: Path = typer.Option(Path("results"), "--out", "-o", help="Results root; writes OUT/NAME/.",
-                             parser=_nonempty_path("--out", "the results root (default results)")),
+                             parser=nonempty_path("--out", "the results root (default results)")),
     seeds: str = typer.Option("0,1,2,3,4", "--seeds", help="Comma-separated seeds (>= 0), or a count (e.g. 3).",
-                              callback=_check_seeds),
+                              callback=check_seeds),
     preset: str = PresetOpt, sets: list[str] = SetOpt,
     rows: str = typer.Option(None, "--rows", help="Comma-separated row slugs or model names to run (default all)."),
     fresh: bool = typer.Option(False, "--fresh", help="Retrain even where finished runs exist."),
     jobs: int = typer.Option(1, "--jobs", "-j", help="Runs trained in parallel processes (>= 1, at most 4 per CPU "
-                             "core; 2 on a 2-core machine).", callback=_at_least(1, "--jobs", _max_jobs(),
+                             "core; 2 on a 2-core machine).", callback=at_least(1, "--jobs", max_jobs(),
                                                                           " (4 per CPU core)")),
     eval_seed: int = typer.Option(0, "--eval-seed", help="Evaluation seed of every run's Monte-Carlo passes.",
-                                  callback=_seed_check("--eval-seed")),
+                                  callback=seed_check("--eval-seed")),
     quiet: bool = QuietOpt,
 ) -> None:
     """Run a named protocol over seeds and write OUT/NAME/table.md (mean ± std, paired differences vs SNGP_U
     with 95 % intervals, rule violations, prior quality) and its figures, like the paper."""
     from model.experiments import run_all, run_experiment, write_index
 
-    seed_list = _parse_seeds(seeds)
+    seed_list = parse_seeds(seeds)
     extra = list(sets or []) + (["run.progress=false"] if quiet else [])
-    from model.train import check_ranges
+    from model.training.checks import check_ranges
 
     check_ranges(load_config(preset, extra))  # fail fast on a bad preset/override or an out-of-range value
     if not Path(artifacts).is_dir():
@@ -486,7 +416,8 @@ def _precheck_experiment(name: str, artifacts: str, preset: str, extra: list[str
     fraction that leaves one sample, an unknown backbone in a row's overrides): refused before
     OUT/NAME/ is created."""
     from model.experiments import EXPERIMENTS, PROTOCOLS
-    from model.train import check_ranges, check_train_size, open_artifacts
+    from model.training.checks import check_ranges, check_train_size
+    from model.training.context import open_artifacts
 
     wanted = rows.split(",") if rows else None
     checked: set[tuple[str, ...]] = set()
@@ -515,15 +446,15 @@ def export(
     fmt: str = typer.Option("nuscenes", "--format", help="nuscenes: the devkit's prediction-challenge JSON "
                             "(global frame, top-k modes with probabilities)."),
     out: Path = typer.Option(None, "--out", "-o", help="File to write (default RUN_DIR/eval/nuscenes_<role>.json).",
-                             parser=_nonempty_path("--out", "the file to write (or leave --out out for the default)")),
+                             parser=nonempty_path("--out", "the file to write (or leave --out out for the default)")),
     role: str = typer.Option("test", "--role", help="train | val | test."),
     top_k: int = typer.Option(10, "--top-k", help="Modes per prediction, 1..25 (the devkit's limit); the "
-                              "devkit's OffRoadRate counts every mode.", callback=_at_least(1, "--top-k")),
+                              "devkit's OffRoadRate counts every mode.", callback=at_least(1, "--top-k")),
     artifacts: str = typer.Option(None, "--artifacts", "-a", help="Use another artifact dir (same anchors).",
-                                  parser=_nonempty("--artifacts", _ARTIFACTS_WHAT)),
+                                  parser=nonempty("--artifacts", ARTIFACTS_WHAT)),
     device: str = DeviceOpt,
     eval_seed: int = typer.Option(0, "--seed", help="Seed of the Monte-Carlo passes (as `evaluate --seed`).",
-                                  callback=_seed_check("--seed")),
+                                  callback=seed_check("--seed")),
     quiet: bool = QuietOpt,
 ) -> None:
     """Write a run's predictions for the nuScenes prediction challenge (the devkit's JSON); score them with
@@ -536,7 +467,7 @@ def export(
         raise ConfigError(f"--role {role!r}: choose train, val or test")
     path = out if out is not None else Path(run_dir) / "eval" / f"nuscenes_{role}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    with _progress_bar(quiet, "export") as bar:
+    with progress_bar(quiet, "export") as bar:
         summary = export_nuscenes(run_dir, path, role=role, top_k=top_k, seed=eval_seed, artifacts=artifacts,
                                   device=device, progress=bar)
     t = summary["temperature"]
@@ -546,62 +477,11 @@ def export(
     sys.stdout.write(f"{path}\n")
 
 
-class _progress_bar:
-    """A rich progress bar on stderr (nothing with ``quiet``); the object is ``progress(done, total)``."""
-
-    def __init__(self, quiet: bool, what: str):
-        self.quiet, self.what, self._bar, self._task = quiet, what, None, None
-
-    def __enter__(self):
-        if not self.quiet:
-            from rich.progress import Progress
-
-            self._bar = Progress(console=err, transient=True)
-            self._bar.__enter__()
-        return self
-
-    def __call__(self, done: int, total: int) -> None:
-        if self._bar is None:
-            return
-        if self._task is None:
-            self._task = self._bar.add_task(self.what, total=total)
-        self._bar.update(self._task, completed=done)
-
-    def __exit__(self, *exc):
-        if self._bar is not None:
-            self._bar.__exit__(*exc)
-        return False
-
-
 @app.command()
 def presets() -> None:
     """List the available presets."""
     for p in available_presets():
         typer.echo(p)
-
-
-def _print_config(cfg: Config) -> None:
-    from model.config import dump_toml
-
-    sys.stdout.write(dump_toml(cfg))
-
-
-def _print_metrics(metrics: dict, as_json: bool = False) -> None:
-    """The metrics on stdout: a table of the scalar ones, or all of them as JSON (``--json``)."""
-    if as_json:
-        import json
-
-        sys.stdout.write(json.dumps(metrics, indent=2, sort_keys=True, default=str) + "\n")
-        return
-    from rich.table import Table
-
-    t = Table(title="evaluation")
-    t.add_column("metric")
-    t.add_column("value", justify="right")
-    for k, v in metrics.items():
-        if isinstance(v, float):
-            t.add_row(k, f"{v:.4f}")
-    Console().print(t)
 
 
 if __name__ == "__main__":

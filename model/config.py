@@ -5,7 +5,18 @@ eval). Presets live in `model/presets/<name>.toml` and list only what differs fr
 below; `load_config(preset, overrides)` applies the preset, then each override in order, checks the
 types, and returns the resolved config, which every run saves as `config.json` + `config.toml`.
 
-Models (`model.name`) and what they mean:
+The [model] section is one flat table (as on disk): the trunk's keys (:data:`TRUNK_KEYS`: name,
+backbone, hidden width, spectral bound, state normalisation) and the keys each registered head
+declares (``config_keys`` of a class registered with ``model.heads.register_head``: a
+:class:`ConfigKey` each, with its default, its valid range, the constructor argument it feeds and
+whether a prior must match it), e.g. ``model.rff_dim`` of the two GP heads. :class:`ModelConfig`
+holds every registered head's keys whichever head the model uses, so a run's config.json has the
+same keys whatever its model. Importing this module does not import torch: the heads (and so
+their keys and models) are imported on the first :func:`model_keys` / :data:`MODELS` lookup,
+e.g. when the first config is made.
+
+Models (`model.name`) are registered with their head (``register_head(name, models=...)``): a
+model is a head plus whether stage 1 trains a rule prior for it. The built-in ones:
 
 | name          | head     | stage-1 prior                          |
 |---------------|----------|----------------------------------------|
@@ -22,6 +33,7 @@ import hashlib
 import json
 import tomllib
 import typing
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field, fields
 from importlib import resources
 from pathlib import Path
@@ -29,12 +41,19 @@ from typing import Any
 
 __all__ = [
     "MODELS",
+    "TRUNK_KEYS",
     "Config",
     "ConfigError",
+    "ConfigKey",
+    "ModelConfig",
+    "ModelSpec",
     "available_presets",
     "config_hash",
     "dump_toml",
     "load_config",
+    "model_keys",
+    "register_model",
+    "unregister_model",
 ]
 
 
@@ -46,20 +65,105 @@ class ConfigError(ValueError):
     """A preset, an override or a value is wrong; the message names it and the fix."""
 
 
+# --------------------------------------------------------------------------- models, [model] keys
+
 @dataclass(frozen=True)
 class ModelSpec:
-    head: str
-    uses_prior: bool
+    head: str  # a registered head (model.heads.HEADS)
+    uses_prior: bool  # stage 1 trains a rule prior for it
     label: str  # row label in the paper's tables
 
 
-MODELS: dict[str, ModelSpec] = {
-    "covernet": ModelSpec("softmax", False, "CoverNet"),
-    "sngp": ModelSpec("sngp", False, "SNGP_U (without rules)"),
-    "sngp-rules": ModelSpec("sngp", True, "SNGP (with rules)"),
-    "shift": ModelSpec("hetsngp", True, "SHIFT"),
-    "shift-norules": ModelSpec("hetsngp", False, "SHIFT (without traffic rules)"),
+_MODELS: dict[str, ModelSpec] = {}
+
+
+def _load_heads() -> None:
+    import model.heads  # noqa: F401 - registers the built-in heads, their keys and their models
+
+
+class _Models(Mapping[str, ModelSpec]):
+    """:data:`MODELS`: a read-only view of the registered models, in registration order; the
+    first lookup imports ``model.heads`` (the built-in heads register their models)."""
+
+    def _all(self) -> dict[str, ModelSpec]:
+        _load_heads()
+        return _MODELS
+
+    def __getitem__(self, name: str) -> ModelSpec:
+        return self._all()[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._all())
+
+    def __len__(self) -> int:
+        return len(self._all())
+
+    def __repr__(self) -> str:
+        return f"MODELS({self._all()!r})"
+
+
+#: ``model.name`` -> :class:`ModelSpec`, as the heads registered them (see the module docstring).
+MODELS: Mapping[str, ModelSpec] = _Models()
+
+
+def register_model(name: str, *, head: str, uses_prior: bool, label: str) -> ModelSpec:
+    """Add the model ``name`` to :data:`MODELS` (``register_head(..., models=...)`` calls this for
+    the models of a head)."""
+    if name in _MODELS:
+        raise ValueError(f"model {name!r} is already registered (head {_MODELS[name].head!r})")
+    _MODELS[name] = spec = ModelSpec(head, bool(uses_prior), label)
+    return spec
+
+
+def unregister_model(name: str | None = None, *, head: str | None = None) -> None:
+    """Remove the model ``name``, or every model of ``head`` (``model.heads.unregister_head``)."""
+    for key in [k for k, v in _MODELS.items() if k == name or (head is not None and v.head == head)]:
+        del _MODELS[key]
+
+
+@dataclass(frozen=True)
+class ConfigKey:
+    """One flat ``model.*`` key: its ``default`` (whose type is the key's type), the constructor
+    argument it feeds (``arg``; heads only, '' = the key's own name), its valid range (``check``,
+    with ``want`` saying what it must be; ``model.training.checks.check_ranges``) and whether a
+    stage-1 prior made with another value does not fit the model (``binds_prior``: stage 2 refuses
+    such a prior, ``model.builders.prior_mismatch``)."""
+
+    default: Any
+    arg: str = ""
+    check: Callable[[Any], bool] | None = None
+    want: str = ""
+    binds_prior: bool = False
+
+    @property
+    def type(self) -> type:
+        return type(self.default)
+
+
+#: The trunk's keys (``model.network.AnchorClassifier`` around the head).
+TRUNK_KEYS: dict[str, ConfigKey] = {
+    "name": ConfigKey("shift"),  # see MODELS
+    "backbone": ConfigKey("resnet50", binds_prior=True),  # model.backbones.list_backbones()
+    "hidden_dim": ConfigKey(4096, check=lambda v: v >= 1, want=">= 1", binds_prior=True),
+    "spec_norm_bound": ConfigKey(2.65, check=lambda v: v > 0, want="> 0"),
+    # standardise the agent state before the trunk's hidden layer
+    "state_norm": ConfigKey(False, binds_prior=True),
 }
+
+#: The order of the [model] keys in config.json / config.toml (and of the range checks) as written
+#: before the heads declared their keys, kept so that those files read as before; keys of heads
+#: registered since follow, in registration order.
+_KEY_ORDER = ("name", "backbone", "hidden_dim", "rff_dim", "num_factors", "spec_norm_bound", "train_mc_samples",
+              "test_mc_samples", "w_sngp", "w_het", "gp_ridge", "gp_amplitude", "state_norm")
+
+
+def model_keys() -> dict[str, ConfigKey]:
+    """Every ``model.*`` key: :data:`TRUNK_KEYS` and the registered heads' ``config_keys``."""
+    from model.heads.base import declared_keys  # imports model.heads: the built-in heads register
+
+    keys = {**TRUNK_KEYS, **declared_keys()}
+    pos = {k: i for i, k in enumerate(_KEY_ORDER)}
+    return dict(sorted(keys.items(), key=lambda kv: pos.get(kv[0], len(pos))))
 
 
 @dataclass
@@ -85,21 +189,28 @@ class DataConfig:
     raster_px: int = 0  # expected raster size; 0 = accept what the artifacts hold
 
 
-@dataclass
 class ModelConfig:
-    name: str = "shift"  # see MODELS
-    backbone: str = "resnet50"
-    hidden_dim: int = 4096
-    rff_dim: int = 1024  # random Fourier features D
-    num_factors: int = 15  # rank R of the heteroscedastic factor covariance
-    spec_norm_bound: float = 2.65
-    train_mc_samples: int = 800
-    test_mc_samples: int = 1000
-    w_sngp: float = 0.1  # test-time weight of the GP variance in the logit noise
-    w_het: float = 0.2  # test-time weight of the heteroscedastic variance
-    gp_ridge: float = 1.0  # initial precision ridge·I of the uninformed GP prior
-    gp_amplitude: float = 1.0  # GP output scale a: kernel a²·k (model.heads.gp; reference ≈ √(D/2))
-    state_norm: bool = False  # standardise the agent state before the trunk's hidden layer
+    """The [model] section: one attribute per key of :func:`model_keys` (the trunk's and every
+    registered head's), its default unless given. Not a dataclass: the heads declare its keys."""
+
+    def __init__(self, **values: Any):
+        keys = model_keys()
+        unknown = [k for k in values if k not in keys]
+        if unknown:
+            raise TypeError(f"unknown [model] keys {unknown}; keys: {', '.join(keys)}")
+        for key, spec in keys.items():
+            setattr(self, key, values.get(key, spec.default))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(vars(self))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, ModelConfig) and vars(self) == vars(other)
+
+    __hash__ = None  # mutable, like the other sections
+
+    def __repr__(self) -> str:
+        return f"ModelConfig({', '.join(f'{k}={v!r}' for k, v in vars(self).items())})"
 
     @property
     def head(self) -> str:
@@ -122,7 +233,10 @@ class StageConfig:
 
 @dataclass
 class Stage1Config(StageConfig):
-    mode: str = "unified"  # unified: one task on the AND of all rule_sets; chained: one task each
+    # unified: one task on the AND of the named sets' rules; naming both paper sets (the default) is the
+    # paper's unified prior, the AND of every rule of the build (model.rule_sets); chained: one task per set
+    mode: str = "unified"
+    # the sets of the build's manifest.json; the default = model.data.schema.PAPER_RULE_SETS (tested)
     rule_sets: list[str] = field(default_factory=lambda: ["drivability", "stop"])
     lambda_gp: float = 35.0  # chained tasks: weight of the previous task's posterior
     lambda_nn: float = 2.8
@@ -171,7 +285,9 @@ class Config:
     preset: str = "cpu-small"
 
     def to_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        d["model"] = self.model.to_dict()
+        return d
 
     def validate(self) -> Config:
         if self.model.name not in MODELS:
@@ -272,12 +388,18 @@ def _field_types(cls: type) -> dict[str, Any]:
     return {f.name: hints[f.name] for f in fields(cls)}
 
 
+def _key_types(obj: Any) -> dict[str, Any]:
+    if isinstance(obj, ModelConfig):
+        return {key: spec.type for key, spec in model_keys().items()}
+    return _field_types(type(obj))
+
+
 def _apply(cfg: Config, section: str, key: str, value: Any) -> None:
     sections = _SECTIONS
     if section not in sections:
         raise ConfigError(f"unknown config section {section!r}; sections: {', '.join(sorted(sections))}")
     obj = getattr(cfg, section)
-    types_ = _field_types(type(obj))
+    types_ = _key_types(obj)
     if key not in types_:
         raise ConfigError(
             f"unknown config key {section}.{key}; keys of [{section}]: {', '.join(types_)}"

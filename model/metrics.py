@@ -13,7 +13,7 @@ Shapes: B batch, K anchors, T = 12 future steps, R rules.
 Ranking follows the devkit (`rank_metric_over_top_k_modes`): modes sorted by descending
 probability; ties are broken by the lower anchor index (a stable sort), which the devkit leaves to
 numpy's unstable argsort. Distances are computed in float64 so that the values agree with
-`nuscenes.eval.prediction.metrics` to float64 rounding (tests/model/train/test_devkit_parity.py).
+`nuscenes.eval.prediction.metrics` to float64 rounding (tests/model/test_devkit_parity.py).
 """
 
 from __future__ import annotations

@@ -141,7 +141,7 @@ class Predictor:
             top_k: how many anchors to return (1..K).
             pose: [B, 3] (x, y, yaw) global poses for ``trajectories_global``; None leaves it None.
         """
-        from model.evaluate import seeded, seeded_output
+        from model.eval_passes import seeded, seeded_output
 
         if not 1 <= top_k <= self.num_anchors:
             raise ValueError(f"top_k must be in 1..{self.num_anchors}, got {top_k}")
@@ -244,10 +244,10 @@ def load_predictor(run_dir: str | Path, *, device: str | None = None, artifacts:
     Raises the same one-line errors as the CLI (``TrainingError``, ``ArtifactError``,
     ``ConfigError``) for a missing run, checkpoint or dataset.
     """
-    from model.checkpoint import read_checkpoint_meta
-    from model.evaluate import load_run_config, validation_log_probs
+    from model.checkpoint import load_trained, read_checkpoint_meta
+    from model.eval_passes import load_run_config, validation_log_probs
     from model.runtime import DistInfo, resolve_device
-    from model.train import Context, load_trained, open_artifacts
+    from model.training.context import Context, open_artifacts
 
     run_dir = Path(run_dir)
     cfg = load_run_config(run_dir)

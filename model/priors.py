@@ -26,9 +26,10 @@ parameter of the feature extractor (the paper's ``theta_NN``), ``"weights"`` onl
 linear kernels (what the reference regularised).
 
 :func:`init_from_prior` prepares the next stage: copies the RFF (always), sets the posterior
-precision start ``gamma_GP Sigma~^{-1}`` (eq. 3), and by default initialises theta_NN, beta and
-the GP LayerNorm from the prior mode (``init_weights=False``: from scratch, the reference's
-behaviour, as an ablation). Chained priors: stage t uses ``init_from_prior(model, prior_{t-1})``
+precision start ``gamma_GP Sigma~^{-1}`` (eq. 3), and by default initialises theta_NN and the
+head parameters the head maps to the prior (``Head.prior_modules``: beta and the GP LayerNorm)
+from the prior mode (``init_weights=False``: from scratch, the reference's behaviour, as an
+ablation). Chained priors: stage t uses ``init_from_prior(model, prior_{t-1})``
 and ``PriorPenalty(prior_{t-1})``, then ``Prior.from_model(model, tasks=prior_{t-1}.tasks +
 [task])``; the precision then holds ``gamma P_{t-1} + sum phi phi^T``.
 """
@@ -228,8 +229,10 @@ def init_from_prior(
 
     Always: copy the RFF ``W, b``; start the posterior precision at ``gamma_gp * Sigma~^{-1}``.
     ``init_weights`` (default): load ``theta~_NN`` (feature extractor incl. BN statistics) and the
-    GP layer's ``beta~`` and LayerNorm. ``include_het``: also the heteroscedastic layers (off by
-    default: they carry no prior and model the noise of another likelihood).
+    head parameters the head maps to the prior (its ``prior_modules``: for the GP heads the GP
+    layer's ``beta~`` and LayerNorm). ``include_het``: also its ``noise_modules`` (HetSNGP's
+    heteroscedastic layers; off by default: they carry no prior and model the noise of another
+    likelihood).
     """
     gp = _gp(model)
     if gp is not None:
@@ -244,9 +247,7 @@ def init_from_prior(
     model.feature_extractor.load_state_dict(prior.feature_extractor)
     if gp is None:
         return
-    keep = ("gp_layer.beta.", "gp_layer.norm.")
-    if include_het:
-        keep += ("factor.", "diag.")
+    keep = model.head.prior_prefixes(include_noise=include_het)  # what the head maps to the prior
     own = model.head.state_dict()
     for k, v in prior.head_state.items():
         if k.startswith(keep):

@@ -3,7 +3,7 @@
 DDP: when `torchrun` sets WORLD_SIZE > 1, `init_distributed()` joins the process group (NCCL on
 CUDA, gloo on CPU), each rank trains on its `DistributedSampler` shard, gradients are averaged by
 `DistributedDataParallel`, and the GP precision increments of the epoch are summed with
-`all_reduce` (see `model.train._sync_precision`). Validation, checkpoints and metrics files are
+`all_reduce` (see `model.training.loop._sync_precision`). Validation, checkpoints and metrics files are
 written by rank 0 only; the other ranks wait at a barrier. Single-process runs use the same code
 with world size 1.
 """

@@ -40,8 +40,14 @@ BatchNorm (``batchnorm``), a deliberate choice:
     ``L = max_c |gamma_c|/sqrt(running_var_c+eps)``; gamma is scaled by ``min(1, c/L)``
     (the formula the reference intended; its ``(|gamma*var+eps|)^-0.05`` was wrong).
 
+Checkpoints: the power-iteration vectors are non-persistent buffers (not in the state dict); a
+resumed run must continue from the same vectors to be bit-identical, so the trainer saves
+:func:`power_iteration_state` beside the weights and restores it with
+:func:`load_power_iteration_state`.
+
 API: :class:`SpectralNormConfig`, :func:`apply_spectral_norm`, :func:`project_`,
-:func:`register_projection_hook`, :func:`spectral_norm_estimate`, :func:`bounded_layers`.
+:func:`register_projection_hook`, :func:`spectral_norm_estimate`, :func:`bounded_layers`,
+:func:`power_iteration_state`, :func:`load_power_iteration_state`.
 """
 
 from __future__ import annotations
@@ -62,6 +68,8 @@ __all__ = [
     "register_projection_hook",
     "spectral_norm_estimate",
     "bounded_layers",
+    "power_iteration_state",
+    "load_power_iteration_state",
 ]
 
 _WARMUP_ITERS = 20  # power iterations when the vectors are (re)created
@@ -241,6 +249,22 @@ def bounded_layers(module: nn.Module) -> Iterator[tuple[str, nn.Module]]:
     for name, m in module.named_modules():
         if hasattr(m, "_sn_bound"):
             yield name, m
+
+
+def power_iteration_state(module: nn.Module) -> dict[str, tuple[torch.Tensor, torch.Tensor, tuple | None]]:
+    """``{layer name: (u, v, input shape)}`` of every bounded layer in ``module`` (copies): what a
+    checkpoint needs beside the state dict to continue the power iteration exactly."""
+    return {name: (m.sn_u.clone(), m.sn_v.clone(), m._sn_input_shape) for name, m in bounded_layers(module)}
+
+
+def load_power_iteration_state(module: nn.Module, state: dict[str, tuple]) -> None:
+    """Restore :func:`power_iteration_state` into the bounded layers of ``module`` (layers missing
+    from ``state`` are left as they are). The loaded weights count as already projected."""
+    for name, m in bounded_layers(module):
+        if name in state:
+            u, v, shape = state[name]
+            m.sn_u, m.sn_v, m._sn_input_shape = u.to(m.weight.device), v.to(m.weight.device), shape
+            m._sn_version = m.weight._version  # the loaded weights are already projected
 
 
 @torch.no_grad()

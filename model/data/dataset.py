@@ -42,7 +42,7 @@ import pyarrow.compute as pc
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from model.api import Batch
 from model.data.errors import FIX as _FIX
@@ -54,12 +54,13 @@ from model.data.schema import (
     FUTURE_STEPS,
     LABELS_DIR,
     MANIFEST_NAME,
+    PAPER_RULE_SETS,
     RASTERS_DIR,
     REQUIRED_SAMPLE_COLUMNS,
     ROLES,
-    RULE_SETS,
     SAMPLES_NAME,
     STATE_COLUMNS,
+    UNIFIED,
 )
 from model.data.validate import validate_artifacts
 
@@ -112,16 +113,21 @@ def read_manifest(root: str | Path) -> dict[str, Any]:
 
 def resolve_rules(spec: str | Sequence[str] | None, manifest: dict[str, Any]) -> list[str]:
     """Rule ids for ``spec``: None -> []; a rule-set name ("unified" = every rule in the build,
-    "stop", "drivability", or any set in the manifest) or rule id; or a list of those."""
+    or a set of the manifest's ``rule_sets``, e.g. "stop", "drivability") or rule id; or a list of
+    those. The sets are the build's (never a hard-coded copy): a paper set the build lacks is
+    refused naming the sets it has."""
     if spec is None:
         return []
     available = [r["id"] for r in manifest.get("rules", [])]
-    sets: dict[str, list[str]] = {k: list(v) for k, v in RULE_SETS.items()}
-    sets.update({k: list(v) for k, v in manifest.get("rule_sets", {}).items()})
-    sets["unified"] = list(available)
+    sets: dict[str, list[str]] = {k: list(v) for k, v in manifest.get("rule_sets", {}).items()}
+    sets[UNIFIED] = list(available)
     items = [spec] if isinstance(spec, str) else list(spec)
     out: list[str] = []
     for item in items:
+        if item in PAPER_RULE_SETS and item not in sets and item not in available:
+            raise ArtifactError(f"rule set {item!r} (one of the paper's rule sets) is not in this build: its "
+                                f"manifest.json rule_sets are {', '.join(k for k in sets if k != UNIFIED) or 'none'}; "
+                                "rebuild the labels with the rules of that set (`shift-label build`)")
         ids = sets.get(item, [item])
         for rid in ids:
             if rid not in available:
@@ -420,19 +426,29 @@ def make_loader(
     batch_size: int,
     shuffle: bool = False,
     num_workers: int = 0,
-    seed: int = 0,
+    seed: int | None = 0,
     drop_last: bool = False,
     pin_memory: bool = False,
+    *,
+    sampler: Sampler | None = None,
+    persistent_workers: bool | None = None,
 ) -> DataLoader:
-    """A DataLoader yielding :class:`Batch` (batched reads; the order depends only on ``seed``)."""
+    """A DataLoader yielding :class:`Batch` (batched reads), the one loader of this package (the
+    trainer's and the evaluation's loaders are made here, ``model.training.context``).
+
+    ``seed``: the loader's own generator (the shuffle order and the workers' base seed depend
+    only on it); ``None``: none of its own, so every pass draws its base seed from torch's global
+    generator (the trainer's loaders: their order comes from ``sampler``, a seeded
+    ``DistributedSampler``). ``persistent_workers``: default ``num_workers > 0``."""
     return DataLoader(
         dataset,
         batch_size=batch_size,
         shuffle=shuffle,
+        sampler=sampler,
         num_workers=num_workers,
         collate_fn=_identity,
-        generator=torch.Generator().manual_seed(seed),
+        generator=None if seed is None else torch.Generator().manual_seed(seed),
         drop_last=drop_last,
         pin_memory=pin_memory,
-        persistent_workers=num_workers > 0,
+        persistent_workers=num_workers > 0 if persistent_workers is None else persistent_workers,
     )

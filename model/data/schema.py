@@ -29,11 +29,14 @@ STATE_COLUMNS: tuple[str, ...] = ("velocity", "acceleration", "yaw_rate")
 ROLES: tuple[str, ...] = ("train", "val", "test")
 FUTURE_STEPS = 12
 
-#: Default rule sets (a manifest's ``rule_sets`` takes precedence); "unified" = all rules.
-RULE_SETS: dict[str, tuple[str, ...]] = {
-    "drivability": ("drivable_area",),
-    "stop": ("red_light", "right_of_way", "pedestrian_crossing"),
-}
+#: The rule sets of a build are its manifest's ``rule_sets`` (``{set: [rule ids]}``, written by
+#: ``pipeline.rulekit.rule_sets``, the one definition); this package never hard-codes which rule is
+#: in which set. It knows only the names of the paper's two sets, which the presets and Table IV's
+#: ablation rows train on (``stage1.rule_sets``); a build without one of them is refused with the
+#: sets it has (``model.rule_sets``). A test checks them against ``pipeline.rulekit.rule_sets``.
+PAPER_RULE_SETS: tuple[str, ...] = ("drivability", "stop")
+#: Not a set of the manifest: every rule of the build (``resolve_rules("unified")``).
+UNIFIED = "unified"
 
 #: Arrow types of the contract (ARTIFACTS.md; the same as pipeline/labelling/schema.py, copied
 #: because ``model`` never imports ``pipeline``). ``model.data.validate`` checks files against them.

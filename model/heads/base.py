@@ -16,22 +16,39 @@ the batch; the evaluation-mode ``forward`` is ``predict(...).to_model_output()``
 
 GP heads keep a Laplace precision matrix. ``reset_precision()`` (call at the start of every
 epoch) and ``update_precision(h, probs)`` are no-ops for heads without one.
+
+What a head declares for the trainer (class attributes; adding a head is its file and one
+``@register_head(name, models=...)``, plus, for a head shipped in this package, its import in
+``model/heads/__init__.py``; nothing else):
+
+* ``config_keys``: the flat ``model.*`` keys it consumes, ``{key: model.config.ConfigKey}`` (the
+  default, the valid range, the constructor argument it feeds, whether a prior must match it).
+  The config accepts and defaults them (``model.config.model_keys``), ``check_ranges`` checks
+  them, ``model.builders.build_model`` passes them to the constructor (:meth:`Head.config_kwargs`).
+  A key two heads share is one ``ConfigKey`` object (e.g. :data:`GP_KEYS`).
+* ``prior_modules``: the submodules whose parameters a stage-1 prior's mode initialises
+  (``model.priors.init_from_prior``; :meth:`Head.prior_prefixes`); ``noise_modules``: those it
+  initialises only with ``include_het=True`` (no prior is placed on them).
+* ``models`` (arguments of :func:`register_head`): the ``model.name`` values it backs, each with
+  whether stage 1 trains a rule prior for it and its table label (``model.config.MODELS``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Literal
+from collections.abc import Callable, Mapping
+from typing import Any, ClassVar, Literal
 
 import torch
 from torch import nn
 
 from model.api import ModelOutput
+from model.config import TRUNK_KEYS, ConfigKey, register_model, unregister_model
 
 Task = Literal["multiclass", "multilabel"]
 TASKS: tuple[str, ...] = ("multiclass", "multilabel")
 
-__all__ = ["Head", "Task", "TASKS", "HEADS", "register_head", "build_head", "check_task", "entropy", "binary_entropy"]
+__all__ = ["Head", "GPHead", "GP_KEYS", "Task", "TASKS", "HEADS", "register_head", "unregister_head", "build_head",
+           "declared_keys", "check_task", "entropy", "binary_entropy"]
 
 
 def check_task(task: str) -> None:
@@ -50,10 +67,26 @@ def binary_entropy(log_q: torch.Tensor, log_1mq: torch.Tensor) -> torch.Tensor:
 
 
 class Head(nn.Module):
-    """Base class. Subclasses implement ``forward(h [B, in_dim], task) -> ModelOutput``."""
+    """Base class. Subclasses implement ``forward(h [B, in_dim], task) -> ModelOutput`` and declare
+    ``config_keys`` / ``prior_modules`` / ``noise_modules`` (see the module docstring)."""
 
     in_dim: int
     num_classes: int
+    config_keys: ClassVar[Mapping[str, ConfigKey]] = {}
+    prior_modules: ClassVar[tuple[str, ...]] = ()
+    noise_modules: ClassVar[tuple[str, ...]] = ()
+
+    @classmethod
+    def config_kwargs(cls, model_cfg: Any) -> dict[str, Any]:
+        """Constructor keyword arguments from a ``model.config.ModelConfig``: ``{ConfigKey.arg:
+        model_cfg.<key>}`` for every key of ``config_keys``."""
+        return {spec.arg or key: getattr(model_cfg, key) for key, spec in cls.config_keys.items()}
+
+    @classmethod
+    def prior_prefixes(cls, include_noise: bool = False) -> tuple[str, ...]:
+        """State-dict prefixes of the parameters a prior's ``head_state`` initialises:
+        ``prior_modules`` (and ``noise_modules`` with ``include_noise``)."""
+        return tuple(f"{m}." for m in (*cls.prior_modules, *(cls.noise_modules if include_noise else ())))
 
     def forward(self, h: torch.Tensor, task: Task = "multiclass") -> ModelOutput:  # pragma: no cover
         raise NotImplementedError
@@ -74,11 +107,26 @@ class Head(nn.Module):
         return None
 
 
+#: The ``model.*`` keys of the random-feature GP layer (``model.heads.gp.RandomFeatureGP``), shared
+#: by the GP heads.
+GP_KEYS: dict[str, ConfigKey] = {
+    # random Fourier features D
+    "rff_dim": ConfigKey(1024, arg="num_features", check=lambda v: v >= 1, want=">= 1", binds_prior=True),
+    # initial precision ridge·I of the uninformed GP prior
+    "gp_ridge": ConfigKey(1.0, arg="ridge", check=lambda v: v > 0, want="> 0"),
+    # GP output scale a: kernel a²·k (model.heads.gp; reference ≈ √(D/2))
+    "gp_amplitude": ConfigKey(1.0, arg="amplitude", check=lambda v: v > 0, want="> 0", binds_prior=True),
+}
+
+
 class GPHead(Head):
     """A head whose logits come from a random-feature GP layer ``self.gp_layer`` (SNGP, HetSNGP):
-    the Laplace precision bookkeeping shared by both."""
+    the Laplace precision bookkeeping shared by both, the GP's ``model.*`` keys, and the prior's
+    mapping: a prior initialises the GP output weights ``beta`` and the input LayerNorm."""
 
     gp_layer: nn.Module
+    config_keys = GP_KEYS
+    prior_modules = ("gp_layer.beta", "gp_layer.norm")
 
     @property
     def gp(self):  # -> RandomFeatureGP
@@ -101,15 +149,45 @@ def map_probs(mu: torch.Tensor, task: str) -> torch.Tensor:
 HEADS: dict[str, type[Head]] = {}
 
 
-def register_head(name: str) -> Callable[[type[Head]], type[Head]]:
+def declared_keys() -> dict[str, ConfigKey]:
+    """The ``model.*`` keys of every registered head, in registration order
+    (``model.config.model_keys`` adds the trunk's)."""
+    out: dict[str, ConfigKey] = {}
+    for cls in HEADS.values():
+        for key, spec in cls.config_keys.items():
+            out.setdefault(key, spec)
+    return out
+
+
+def register_head(name: str, *, models: Mapping[str, Mapping[str, Any]] | None = None
+                  ) -> Callable[[type[Head]], type[Head]]:
+    """Class decorator: register a :class:`Head` subclass as ``name`` (:data:`HEADS`) and the models
+    it backs, ``models={model name: {"uses_prior": bool, "label": str}}`` (``model.config.MODELS``).
+    Its ``config_keys`` may not be trunk keys, and a key another head declares too must be the
+    same ``ConfigKey`` (one default, one range)."""
+
     def deco(cls: type[Head]) -> type[Head]:
         if name in HEADS:
             raise ValueError(f"head {name!r} is already registered")
+        known = declared_keys()
+        for key, spec in cls.config_keys.items():
+            if key in TRUNK_KEYS:
+                raise ValueError(f"head {name!r} declares model.{key}, a key of the trunk (model.config.TRUNK_KEYS)")
+            if key in known and known[key] != spec:
+                raise ValueError(f"head {name!r} declares model.{key} unlike an earlier head: share one ConfigKey")
+        for model_name, spec in (models or {}).items():
+            register_model(model_name, head=name, uses_prior=spec["uses_prior"], label=spec["label"])
         HEADS[name] = cls
         cls.registry_name = name
         return cls
 
     return deco
+
+
+def unregister_head(name: str) -> None:
+    """Remove the head ``name`` and its models (e.g. a head a test registered for itself)."""
+    HEADS.pop(name)
+    unregister_model(head=name)
 
 
 def build_head(name: str, in_dim: int, num_classes: int, **kwargs) -> Head:

@@ -161,6 +161,12 @@ class RandomFeatureGP(nn.Module):
         self.reset_precision()
 
     @torch.no_grad()
+    def assign_precision(self, precision: torch.Tensor) -> None:
+        """``P <- precision`` (in place, e.g. the sum of every DDP rank's increments of an epoch)."""
+        self.precision.copy_(precision)
+        self._invalidate()
+
+    @torch.no_grad()
     def update_precision(self, phi: torch.Tensor, probs: torch.Tensor | None = None, task: str = "multiclass") -> None:
         """``P += sum_i w_i phi_i phi_i^T`` for a batch ``phi [B, D]``; ``probs [B, K]`` give the
         weights (not needed for ``precision_weight="gaussian"``)."""

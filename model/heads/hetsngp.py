@@ -54,7 +54,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from model.api import ModelOutput
+from model.config import ConfigKey
 from model.heads.base import (
+    GP_KEYS,
     GPHead,
     Task,
     binary_entropy,
@@ -81,13 +83,28 @@ from model.heads.predictive import (
 ML_GP_NODES, ML_HET_NODES = 32, 64
 
 
-@register_head("hetsngp")
+@register_head("hetsngp", models={"shift": {"uses_prior": True, "label": "SHIFT"},
+                                  "shift-norules": {"uses_prior": False, "label": "SHIFT (without traffic rules)"}})
 class HetSNGPHead(GPHead):
     """Args: ``num_factors`` R (10), ``temperature`` tau (1.0; the paper uses 1.25 in stage 2),
     ``train_mc_samples`` (100), ``test_mc_samples`` (1000), ``sngp_var_weight`` (0.1),
     ``het_var_weight`` (0.2), ``min_scale`` (1e-3), ``eval_seed`` (0: the seed of the
     evaluation-mode forward), ``gp_samples`` (S_f = 64 GP draws of the decomposition); the rest go
-    to :class:`RandomFeatureGP`."""
+    to :class:`RandomFeatureGP`. ``model.*`` keys: the GP layer's and those below; a prior
+    initialises the GP part (``prior_modules``), the noise layers only with ``include_het``."""
+
+    config_keys = {
+        **GP_KEYS,
+        # rank R of the heteroscedastic factor covariance
+        "num_factors": ConfigKey(15, check=lambda v: v >= 1, want=">= 1", binds_prior=True),
+        "train_mc_samples": ConfigKey(800, check=lambda v: v >= 1, want=">= 1"),
+        "test_mc_samples": ConfigKey(1000, check=lambda v: v >= 1, want=">= 1"),
+        # test-time weight of the GP variance in the logit noise
+        "w_sngp": ConfigKey(0.1, arg="sngp_var_weight", check=lambda v: v >= 0, want=">= 0"),
+        # test-time weight of the heteroscedastic variance
+        "w_het": ConfigKey(0.2, arg="het_var_weight", check=lambda v: v >= 0, want=">= 0"),
+    }
+    noise_modules = ("factor", "diag")
 
     def __init__(
         self,

@@ -57,12 +57,14 @@ from model.heads.gp import RandomFeatureGP
 from model.heads.predictive import Prediction, gp_sigmoid_quadrature, gp_softmax_mc, mc_noise
 
 
-@register_head("sngp")
+@register_head("sngp", models={"sngp": {"uses_prior": False, "label": "SNGP_U (without rules)"},
+                               "sngp-rules": {"uses_prior": True, "label": "SNGP (with rules)"}})
 class SNGPHead(GPHead):
     """Args: ``num_features`` D (1024), ``lengthscale``, ``normalize_input``, ``scale_features``,
     ``rff_init``, ``ridge``, ``precision_weight``, ``auto_update_precision`` (see ``gp.py``),
     ``mean_field_factor`` (pi/8), ``predictive`` ("mean_field" | "mc" | "map"), ``mc_samples``,
-    ``temperature`` (test time), ``eval_seed`` (0, the MC seed of the evaluation forward)."""
+    ``temperature`` (test time), ``eval_seed`` (0, the MC seed of the evaluation forward).
+    ``model.*`` keys: those of the GP layer (:data:`~model.heads.base.GP_KEYS`)."""
 
     def __init__(
         self,

@@ -19,8 +19,10 @@ from model.heads.base import Head, Task, binary_entropy, check_task, entropy, re
 from model.heads.predictive import Prediction
 
 
-@register_head("softmax")
+@register_head("softmax", models={"covernet": {"uses_prior": False, "label": "CoverNet"}})
 class SoftmaxHead(Head):
+    """No ``model.*`` keys of its own and no GP layer, so no prior can be made from it or bind it."""
+
     def __init__(self, in_dim: int, num_classes: int, bias: bool = True):
         super().__init__()
         self.in_dim, self.num_classes = in_dim, num_classes

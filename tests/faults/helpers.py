@@ -7,7 +7,7 @@ from pathlib import Path
 
 from typer.testing import CliRunner
 
-from tests.model.train.helpers import TINY
+from tests.model.training.helpers import TINY
 
 runner = CliRunner()
 SETS = [x for s in TINY for x in ("--set", s)]  # the tiny model, as --set options

@@ -22,7 +22,7 @@ from model.train import StopTraining, run_full
 from tests.faults.helpers import REPO, SETS, one_line, runner
 from tests.fixtures.signals import sigint_default
 from tests.fixtures.tiny_artifacts import write_tiny_artifacts
-from tests.model.train.helpers import TINY
+from tests.model.training.helpers import TINY
 
 
 def _stage2(art, out, *extra):
@@ -161,9 +161,9 @@ def test_stale_temp_files_of_a_killed_write_are_removed(art, tmp_path):
 # --- Ctrl-C -----------------------------------------------------------------------------------
 
 def test_ctrl_c_says_what_was_kept_and_how_to_resume(art, tmp_path, monkeypatch):
-    import model.train as train
+    import model.training.loop as loop  # the epoch loop (model.train re-exports it)
 
-    real = train._broadcast
+    real = loop._broadcast
     calls = {"n": 0}
 
     def interrupting(*a, **kw):
@@ -172,12 +172,12 @@ def test_ctrl_c_says_what_was_kept_and_how_to_resume(art, tmp_path, monkeypatch)
             raise KeyboardInterrupt
         return real(*a, **kw)
 
-    monkeypatch.setattr(train, "_broadcast", interrupting)
+    monkeypatch.setattr(loop, "_broadcast", interrupting)
     run = tmp_path / "run"
     out = one_line(_stage2(art, run), 130, "interrupted:", f"kept {run / 'stage2' / 'last.pt'} with 2 of 3 epoch(s)",
                     "--resume")
     assert "lost" in out
-    monkeypatch.setattr(train, "_broadcast", real)
+    monkeypatch.setattr(loop, "_broadcast", real)
     res = _stage2(art, run, "--resume")
     assert res.exit_code == 0, res.output
     hist = json.loads((run / "stage2" / "metrics.json").read_text())["epochs"]
@@ -185,12 +185,12 @@ def test_ctrl_c_says_what_was_kept_and_how_to_resume(art, tmp_path, monkeypatch)
 
 
 def test_ctrl_c_before_the_first_epoch(art, tmp_path, monkeypatch):
-    import model.train as train
+    import model.training.loop as loop
 
     def interrupted(*a, **kw):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(train, "evaluate_task", interrupted)
+    monkeypatch.setattr(loop, "evaluate_task", interrupted)
     one_line(_stage2(art, tmp_path / "run"), 130, "interrupted:", "no epoch had finished", "--resume")
     _no_temps(tmp_path / "run")
 

@@ -19,7 +19,7 @@ from model.data import ArtifactDataset, ArtifactInvalid, validate_artifacts
 from model.data import validate as validate_mod
 from tests.fixtures.tiny_artifacts import write_tiny_artifacts
 
-from .train.helpers import TINY
+from .training.helpers import TINY
 
 
 @pytest.fixture(scope="module")

@@ -19,7 +19,7 @@ from model.calibration_breakdown import (
 from model.experiments import Protocol, Row, format_table, row_metrics
 from model.stats import ece
 
-from .train.helpers import TINY
+from .training.helpers import TINY
 
 F32 = 1e-6  # the confidences are float32
 

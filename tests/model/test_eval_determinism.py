@@ -21,7 +21,7 @@ from model.config import load_config
 from model.evaluate import evaluate_run, read_per_sample
 from model.train import run_full
 
-from .train.helpers import TINY
+from .training.helpers import TINY
 
 ROOT = Path(__file__).resolve().parents[2]
 EXACT = ("sample_idx", "gt_class", "top1", "RNK", "correct", "scene", "city", "ood")

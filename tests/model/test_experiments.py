@@ -19,7 +19,7 @@ from model.experiments import (
     write_index,
 )
 
-from .train.helpers import TINY
+from .training.helpers import TINY
 
 FAST = [*TINY, "stage2.epochs=1", "eval.n_qualitative=0"]
 

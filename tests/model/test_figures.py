@@ -24,7 +24,7 @@ from model.plots import (
 )
 from model.train import run_full
 
-from .train.helpers import TINY
+from .training.helpers import TINY
 
 PNG = b"\x89PNG\r\n\x1a\n"
 

@@ -13,7 +13,7 @@ from model.calibration_breakdown import motion_state, velocities
 from model.evaluate import read_per_sample, validation_pass
 from model.stats import ece
 
-from .train.helpers import train_tiny_shift
+from .training.helpers import train_tiny_shift
 
 
 @pytest.fixture(scope="module")

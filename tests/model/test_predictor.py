@@ -17,7 +17,7 @@ from model.predictor import agent_to_global
 from model.train import TrainingError
 from tests.fixtures.tiny_artifacts import write_tiny_artifacts
 
-from .train.helpers import train_tiny_shift
+from .training.helpers import train_tiny_shift
 
 
 @pytest.fixture(scope="module")

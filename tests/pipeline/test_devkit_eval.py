@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 from model.cli import app as train_app
 from model.evaluate import evaluate_run
 from pipeline.cli.label import app as label_app
-from tests.model.train.helpers import train_tiny_shift
+from tests.model.training.helpers import train_tiny_shift
 
 # ours (metrics.json) -> the devkit's (flattened name@k); ADE/FDE in metres, miss rate a share
 SAME = {"minADE_1": "MinADEK@1", "minADE_5": "MinADEK@5", "minFDE_1": "MinFDEK@1", "minFDE_5": "MinFDEK@5",

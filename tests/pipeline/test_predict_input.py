@@ -13,7 +13,7 @@ import torch
 
 from model import load_predictor
 from pipeline.predict_input import PredictionInputError, prediction_input
-from tests.model.train.helpers import train_tiny_shift
+from tests.model.training.helpers import train_tiny_shift
 
 
 @pytest.fixture(scope="module")

@@ -5,8 +5,7 @@ import json
 import pytest
 
 from model.experiments import PROTOCOLS, format_table, run_experiment
-
-from .helpers import TINY
+from tests.model.training.helpers import TINY
 
 
 def test_full_protocol_table(tiny_artifacts, tmp_path):

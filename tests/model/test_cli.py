@@ -7,8 +7,7 @@ from typer.testing import CliRunner
 
 from model.cli import app
 from tests.fixtures.tiny_artifacts import write_tiny_artifacts
-
-from .helpers import TINY
+from tests.model.training.helpers import TINY
 
 runner = CliRunner()
 SETS = [x for s in TINY for x in ("--set", s)]
