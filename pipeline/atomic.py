@@ -1,9 +1,16 @@
-"""Atomic file writes: the one implementation every `pipeline` writer uses.
+"""Atomic file writes: the one implementation every `pipeline` writer of a single file uses.
 
 A file is written to a hidden sibling temp name (pyarrow and DuckDB globs skip dot-files),
 fsynced and `os.replace`d into place, so a reader sees the old file or the new one, never half a
-file; the temp file is removed if the write fails. An OS error (disk full, read-only, ...)
-names the file that was being written, not its temp name.
+file, and a file's content is on disk before its name is (a ``.done.json`` marker, written
+after its part, is never durable before the part's bytes); the temp file is removed if the write
+fails. The directory is not fsynced. An OS error (disk full, read-only, ...) names the file
+that was being written, not its temp name.
+
+The exception is a directory published as a whole: the world generator
+(:mod:`pipeline.world.generate`) writes its files plainly into a hidden temp directory and
+renames the directory onto ``--out`` when every file is written, so no file needs a rename of
+its own there.
 """
 
 from __future__ import annotations
@@ -42,13 +49,19 @@ def _naming(exc: OSError, path: Path) -> OSError:
 
 @contextlib.contextmanager
 def atomic_target(path: Path) -> Iterator[Path]:
-    """Yield a temp sibling of ``path`` to write; it is renamed onto ``path`` when the block ends
-    and removed when it raises. An OS error is re-raised naming ``path``."""
+    """Yield a temp sibling of ``path`` to write (and close); when the block ends it is fsynced
+    and renamed onto ``path``; it is removed when the block raises. An OS error is re-raised
+    naming ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = tmp_path_for(path)
     try:
         yield tmp
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
         os.replace(tmp, path)
     except OSError as exc:
         tmp.unlink(missing_ok=True)
@@ -59,10 +72,8 @@ def atomic_target(path: Path) -> Iterator[Path]:
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
-    with atomic_target(path) as tmp, open(tmp, "wb") as fh:
+    with atomic_target(path) as tmp, open(tmp, "wb") as fh:  # fsynced by atomic_target
         fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
 
 
 def atomic_write_json(path: Path, obj, *, indent: int = 2, sort_keys: bool = True) -> None:

@@ -3,7 +3,9 @@
 Every construction of a devkit object in ``pipeline/`` and ``bench/`` goes through this module:
 :func:`load_nuscenes` (the tables), :func:`predict_helper` and :func:`load_devkit` (tables plus
 ``PredictHelper``), :func:`load_map` (one map expansion, ``NuScenesMap``) and
-:func:`prediction_split` (the challenge split's ``<instance>_<sample>`` tokens). Each applies the
+:func:`prediction_split` (the challenge split's ``<instance>_<sample>`` tokens). Beside them, two
+facts of the dataset every part shares: :data:`VERSION_SPLITS` (the challenge splits of each
+version) and :func:`city_of` (a map location's city). Each loader applies the
 project's devkit shims (below, :func:`apply_shims`) before the devkit is used and passes the
 project's settings (``verbose=False``; dataroots as strings). Another dataset (a devkit-like
 source of tables, maps and prediction splits) would be added behind these functions; their
@@ -144,3 +146,19 @@ def prediction_split(split: str, dataroot: str | Path) -> list[str]:
     from nuscenes.eval.prediction.splits import get_prediction_challenge_split
 
     return get_prediction_challenge_split(split, dataroot=str(dataroot))
+
+
+# ----------------------------------------------------------------------------- dataset facts
+
+#: The prediction-challenge splits of each devkit version, in the order a build lays out its
+#: samples (``sample_idx``).
+VERSION_SPLITS: dict[str, tuple[str, ...]] = {
+    "v1.0-mini": ("mini_train", "mini_val"),
+    "v1.0-trainval": ("train", "train_val", "val"),
+}
+
+
+def city_of(location: str) -> str:
+    """The city of a map location: ``"boston"`` (boston-seaport), else ``"singapore"`` (the three
+    singapore-* maps)."""
+    return "boston" if location.startswith("boston") else "singapore"

@@ -10,7 +10,7 @@ model: records of ``Prediction.serialize()`` (instance, sample, prediction [mode
 global frame, probabilities [modes]).
 
 OffRoadRate rasterises the drivable area of all four maps at 10 px/m when the config loads (about
-9 s and 3 GB; ../shared/reference/nuscenes_devkit.md §3.6); ``offroad=False`` leaves it out.
+9 s and 3 GB, measured with devkit 1.2.0); ``offroad=False`` leaves it out.
 """
 
 from __future__ import annotations

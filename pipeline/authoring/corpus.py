@@ -7,8 +7,8 @@ devkit does not expose in code. The passages come from:
   ``NuScenesMapExplorer`` (introspected, so they match the version that is installed);
 * ``schema``  — one passage per map-expansion layer (fields, meanings, stop-line types and cues),
   plus the file-format notes;
-* ``api``     — the rule-context API rules receive (``pipeline.rulekit.api`` and, when present,
-  ``pipeline.rulekit.geometry``), introspected from the code and its docstrings;
+* ``api``     — the rule-context API rules receive (``pipeline.rulekit.api``, ``.geometry`` and
+  ``.signals``: the modules a rule may import), introspected from the code and its docstrings;
 * ``rule``    — the approved rules in ``rules/`` (hash-pinned ones only) as worked examples;
 * ``mapfacts``— optional: per-location layer counts read from a dataroot's map JSONs.
 

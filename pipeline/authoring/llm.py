@@ -15,7 +15,8 @@ thread that hands chunks over a queue, the caller waits on that queue only until
 (so the worker's blocked ``recv`` returns at once) and the client is replaced. ``chat`` thus
 returns, or raises :class:`LLMTimeout`, within the deadline plus a few milliseconds.
 
-Errors the client raises, and what they become (see shared ecosystem notes):
+Errors the client (ollama 0.6.5) raises, and what they become; it wraps a refused connection
+only when not streaming:
 ``ConnectionError`` (non-streaming) / ``httpx.ConnectError`` (streaming, first iteration) ->
 :class:`OllamaUnavailable`; ``ResponseError`` 404 -> :class:`ModelNotFound`;
 ``httpx.TimeoutException`` or a passed deadline -> :class:`LLMTimeout`; anything else from the

@@ -4,13 +4,22 @@ The devkit does not describe its JSON schema in code (records are plain dicts), 
 fields, their meanings and the stop-line types / cues are stated here once. Each entry becomes one
 retrieval passage; the ``about`` sentence says in plain words what the layer is *for*, so that a
 natural-language rule ("stop at red lights") finds the layers it needs. ``rule_access`` says how a
-rule reaches the layer through ``RuleContext`` (see ``pipeline.rulekit.api``).
+rule reaches the layer through ``RuleContext`` (see ``pipeline.rulekit.api``), or that it cannot:
+a rule imports only what ``static_check.ALLOWED_IMPORTS`` allows (no devkit), and sees the map
+only as ``ctx.map`` (:mod:`pipeline.rulekit.mapindex`: the indexed polygon layers and the
+``traffic_light`` lines), so whatever needs a ``NuScenesMap`` method is out of its reach.
 
 Sources: the devkit's ``map_api.py`` (``_load_layers``, ``_get_stop_line_cue``, ``get_map_mask``)
-and the map-expansion 1.3 JSON files; facts cross-checked in ``shared/reference/nuscenes_devkit.md``.
+and the map-expansion 1.3 JSON files.
 """
 
 from __future__ import annotations
+
+from pipeline.authoring.static_check import ALLOWED_IMPORTS
+
+#: What ``rule_access`` says of a layer a rule cannot reach.
+_NO_DEVKIT = ("a rule cannot call the devkit (it may import only " + ", ".join(ALLOWED_IMPORTS)
+              + ")")
 
 #: One entry per layer: kind (polygon / line / geometric / graph), about, fields, rule_access.
 LAYERS: dict[str, dict] = {
@@ -26,9 +35,10 @@ LAYERS: dict[str, dict] = {
             "polygon_tokens": "LIST of polygon tokens (one drivable area may have several polygons)",
         },
         "rule_access": (
-            "ctx.map['drivable_area'].geoms (already the union of each record's polygons); "
-            "ctx.map['drivable_area'].union() gives one polygon; test paths or footprints with "
-            "shapely.covered_by(ctx.paths, area) / shapely.within(ctx.footprints, area)."
+            "ctx.map['drivable_area'].geoms holds one entry per polygon (a record with several "
+            "polygon_tokens appears once per polygon, its token and record repeated); "
+            "area = ctx.map['drivable_area'].union() gives one geometry; test paths or footprints "
+            "with shapely.covered_by(ctx.paths, area) / shapely.within(ctx.footprints, area)."
         ),
     },
     "road_segment": {
@@ -82,8 +92,10 @@ LAYERS: dict[str, dict] = {
             "right_lane_divider_segments": "list of {node_token, segment_type} along the right edge",
         },
         "rule_access": (
-            "ctx.map['lane'] geoms/records; centre lines and headings through the devkit "
-            "(NuScenesMap.discretize_lanes, get_arcline_path, arcline_path_3)."
+            "ctx.map['lane'] geoms (lane polygons) and records. Centre lines and lane headings "
+            "(NuScenesMap.discretize_lanes, get_arcline_path) are not reachable: " + _NO_DEVKIT
+            + "; the travel direction through a stop line a lane crosses is in the stop "
+            "line's record (_approach_yaw)."
         ),
         "values": {
             "segment_type": [
@@ -99,7 +111,8 @@ LAYERS: dict[str, dict] = {
             "outgoing lane (straight, left turn, right turn). Searchable but not rendered."
         ),
         "fields": {"token": "record token", "polygon_token": "polygon (may be empty)"},
-        "rule_access": "ctx.map['lane_connector']; the lane graph in connectivity/arcline_path_3.",
+        "rule_access": ("ctx.map['lane_connector'] (geoms, records); the lane graph "
+                        "(connectivity, arcline_path_3) is not reachable: " + _NO_DEVKIT + "."),
     },
     "ped_crossing": {
         "kind": "polygon",
@@ -183,7 +196,7 @@ LAYERS: dict[str, dict] = {
             "line_token": "line geometry",
             "road_segment_token": "road segment",
         },
-        "rule_access": "not indexed in ctx.map; line layers come from NuScenesMap.extract_line.",
+        "rule_access": "not in ctx.map and not reachable (NuScenesMap.extract_line): " + _NO_DEVKIT + ".",
     },
     "lane_divider": {
         "kind": "line",
@@ -196,7 +209,7 @@ LAYERS: dict[str, dict] = {
             "line_token": "line geometry",
             "lane_divider_segments": "list of {node_token, segment_type}",
         },
-        "rule_access": "not indexed in ctx.map; NuScenesMap.extract_line(record['line_token']).",
+        "rule_access": "not in ctx.map and not reachable (NuScenesMap.extract_line): " + _NO_DEVKIT + ".",
     },
     "traffic_light": {
         "kind": "line",
@@ -215,8 +228,10 @@ LAYERS: dict[str, dict] = {
             "pose": "{tx, ty, tz, rx, ry, rz} position and orientation",
         },
         "rule_access": (
-            "reached from a stop line: stop_line.traffic_light_tokens (TRAFFIC_LIGHT type); "
-            "get_map_mask and the rasterizers skip this layer."
+            "ctx.map['traffic_light'] (when the map has lights): geoms are the 2-node "
+            "LineStrings, records the fields above; reached from a stop line through "
+            "stop_line.traffic_light_tokens (TRAFFIC_LIGHT type). get_map_mask and the "
+            "rasterizers skip this layer."
         ),
     },
     "node": {
@@ -229,7 +244,8 @@ LAYERS: dict[str, dict] = {
         "kind": "geometric",
         "about": "Line: a polyline of nodes used by divider, traffic-light and edge lines.",
         "fields": {"token": "record token", "node_tokens": "ordered node tokens"},
-        "rule_access": "NuScenesMap.extract_line(line_token) -> shapely LineString",
+        "rule_access": ("resolved into the geometries of ctx.map; NuScenesMap.extract_line is not "
+                        "reachable: " + _NO_DEVKIT + "."),
     },
     "polygon": {
         "kind": "geometric",
@@ -239,7 +255,8 @@ LAYERS: dict[str, dict] = {
             "exterior_node_tokens": "outer ring",
             "holes": "list of {node_tokens}",
         },
-        "rule_access": "NuScenesMap.extract_polygon(polygon_token) -> shapely Polygon",
+        "rule_access": ("resolved into the geometries of ctx.map (holes kept); "
+                        "NuScenesMap.extract_polygon is not reachable: " + _NO_DEVKIT + "."),
     },
     "arcline_path_3": {
         "kind": "graph",
@@ -251,13 +268,16 @@ LAYERS: dict[str, dict] = {
         "fields": {
             "<lane_or_connector_token>": "list of {start_pose [x, y, yaw], end_pose, shape, radius, segment_length [3]}",
         },
-        "rule_access": "NuScenesMap.get_arcline_path(token), discretize_lanes(tokens, resolution_meters)",
+        "rule_access": ("not reachable (NuScenesMap.get_arcline_path, discretize_lanes): "
+                        + _NO_DEVKIT + "; a stop line a lane crosses carries that lane's heading "
+                        "in its record (_approach_yaw)."),
     },
     "connectivity": {
         "kind": "graph",
         "about": "Lane graph: for each lane or connector, the incoming and outgoing lanes.",
         "fields": {"<token>": "{incoming: [tokens], outgoing: [tokens]}"},
-        "rule_access": "NuScenesMap.get_incoming_lane_ids / get_outgoing_lane_ids",
+        "rule_access": ("not reachable (NuScenesMap.get_incoming_lane_ids / get_outgoing_lane_ids): "
+                        + _NO_DEVKIT + "."),
     },
 }
 
@@ -268,6 +288,8 @@ FORMAT_NOTES = (
     "Top-level keys: version ('1.3'), canvas_edge [w, h] in metres, the geometric layers node/line/"
     "polygon, the polygon layers, the line layers and the lane graph (arcline_path_3, connectivity). "
     "Coordinates are metres in the global map frame (x east, y north). Singapore maps drive on the "
-    "left, Boston on the right. Tokens are strings; records are dicts, looked up with "
-    "NuScenesMap.get(layer, token)."
+    "left, Boston on the right. Tokens are strings; records are dicts. A rule never sees the files "
+    "or a NuScenesMap: it gets ctx.map (RuleContext), built by the labeller from the polygon "
+    "layers and the traffic_light lines; the NuScenesMap methods in this corpus are how that "
+    "index is built, not calls a rule can make: " + _NO_DEVKIT + "."
 )

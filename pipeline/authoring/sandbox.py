@@ -1,9 +1,10 @@
 """The trial's view of the confined executor: run one candidate rule on a few contexts.
 
-Rule code runs in :mod:`pipeline.confine` (one confined process: new network namespace, a
-private uid when started as root, rlimits, Landlock, seccomp; plain data in, validated masks out),
-the same executor every labelling worker uses. This module only maps its per-sample outcomes
-onto the trial report's findings. The static check (``static_check.py``) is defence in depth and
+Rule code runs in :mod:`pipeline.confine` (one confined process: rlimits, no_new_privs, Landlock
+and seccomp always; a private uid only when started as root; a new network namespace when the
+kernel allows one, best effort, as seccomp denies every socket anyway; plain data in, validated
+masks out), the same executor every labelling worker uses. This module only maps its per-sample
+outcomes onto the trial report's findings. The static check (``static_check.py``) is defence in depth and
 repair feedback for the LLM, not the boundary.
 """
 
@@ -28,11 +29,17 @@ from pipeline.confine.wire import split_error
 
 @dataclass(frozen=True)
 class SandboxLimits:
-    """Resource limits of one sandbox run."""
+    """Resource limits of one sandbox run, as :func:`_to_exec_limits` hands them to the confined
+    executor (wall-clock deadlines are extended by the time the process waited for a CPU, at
+    most doubled; see :mod:`pipeline.confine.executor`)."""
 
-    cpu_s: int = 30  # CPU seconds for the whole child (imports take ~1-2 s)
-    wall_s: float = 90.0  # wall clock for the whole child
-    per_call_s: float = 15.0  # wall clock for one check(ctx) call
+    cpu_s: int = 30  # RLIMIT_CPU of the rule process over its whole life (imports take ~1-2 s)
+    #: Start-up deadline, per phase: spawn to READY (imports, lockdown), then GO to LOADED
+    #: (compiling and running the rule module). Not a limit on the whole run.
+    wall_s: float = 90.0
+    #: Per-sample deadline: each sample's result within this of the previous one (the first
+    #: within twice this: it also covers unpacking the maps and the batch).
+    per_call_s: float = 15.0
     memory_mb: int = 2048  # address space: the child needs < 400 MB on the mini world
     max_files: int = 64
 
@@ -49,18 +56,15 @@ class SampleOutcome:
 @dataclass
 class SandboxResult:
     outcomes: list[SampleOutcome] = field(default_factory=list)
-    blocked: list[str] = field(default_factory=list)  # operations the audit hook refused
     load_error: dict | None = None  # the module itself failed to run
     crash: str | None = None  # the child died or was killed (limit reached)
-    stdout: str = ""
     wall_s: float = 0.0
-    returncode: int | None = None
     n_contexts: int = 0
     isolation: str = ""  # the confinement layers the rule process applied, comma-separated
 
     @property
     def ok(self) -> bool:
-        return (self.crash is None and self.load_error is None and not self.blocked
+        return (self.crash is None and self.load_error is None
                 and len(self.outcomes) == self.n_contexts and all(o.ok for o in self.outcomes))
 
     def findings(self) -> list[Finding]:
@@ -68,8 +72,6 @@ class SandboxResult:
         out: list[Finding] = []
         if self.crash:
             out.append(Finding("sandbox-limit", self.crash))
-        for b in self.blocked[:10]:
-            out.append(Finding("sandbox-blocked", f"the sandbox blocked a forbidden operation: {b}"))
         if self.load_error:
             e = self.load_error
             out.append(Finding("module-error", f"running the module raised {e['type']}: {e['message']}",
@@ -82,8 +84,9 @@ class SandboxResult:
             if key in seen:
                 continue
             seen.add(key)
-            code = {"WrongReturnType": "wrong-return", "WrongReturnShape": "wrong-return",
-                    "ContextMutated": "mutates-ctx", "MemoryError": "sandbox-limit"}.get(
+            # the error types the rule process reports (pipeline/confine/child.py); a refused
+            # operation surfaces as the exception it raised (PermissionError, ...): runtime-error
+            code = {"WrongReturnType": "wrong-return", "MemoryError": "sandbox-limit"}.get(
                 o.error["type"], "runtime-error")
             out.append(Finding(code, f"on trial sample {o.index}: {o.error['type']}: "
                                      f"{o.error['message']}", (o.error.get("lines") or [0])[-1]))

@@ -223,9 +223,11 @@ def summarize(samples: list[TrialSample], result: SandboxResult,
         "ok": result.ok, "n_samples": len(samples), "n_anchors": int(len(labels[0])) if labels and
         labels[0] is not None else None, "per_scene": per_scene, "per_sample": per_sample,
         "agreement": agreement, "findings": [f.to_dict() for f in result.findings()],
+        # blocked / returncode / stdout: keys of the candidate.json format from an earlier
+        # sandbox, kept for readers of it; always [], None and "" (a refused operation is a
+        # finding, the rule process's exit is in "crash", its output goes to /dev/null)
         "sandbox": {"wall_s": round(result.wall_s, 3), "isolation": result.isolation,
-                    "blocked": result.blocked, "crash": result.crash,
-                    "returncode": result.returncode, "stdout": result.stdout[:2000]},
+                    "blocked": [], "crash": result.crash, "returncode": None, "stdout": ""},
     }
 
 

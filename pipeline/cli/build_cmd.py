@@ -39,7 +39,7 @@ def build(
     scheduler_file: Path = typer.Option(None, "--scheduler-file", help="Or the JSON file an existing Dask scheduler wrote (`dask scheduler --scheduler-file F`; paths must be shared)."),
     seed: int = typer.Option(0, "--seed", min=0, max=2**32 - 1, help="Seed of the mini val-scene draw and the set-cover subsample."),
     chunk_size: int = typer.Option(64, "--chunk-size", max=1_000_000, help="Samples per Dask task (and per raster shard / labels part)."),
-    limit: int = typer.Option(None, "--limit", max=2**31 - 1, help="Only N prediction tokens of each split, evenly strided over its scenes (quick builds)."),
+    limit: int = typer.Option(None, "--limit", max=2**31 - 1, help="Only N prediction tokens of each split, an even stride over its token list (quick builds; part of the dataset id)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bars."),
     max_rule_failures: float = typer.Option(0.01, "--max-rule-failures", min=0.0, max=1.0, help="Stop before publishing the dataset when a rule fails (raises, times out, returns a wrong mask) on more than this fraction of the samples."),
 ) -> None:

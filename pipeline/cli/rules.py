@@ -424,6 +424,7 @@ def pin(
 def keys(
     trust_file: Path | None = typer.Option(None, "--trust", help="Trust the approvals of this public key file (ed25519 one-line or PEM): copied into <keys dir>/trusted/."),
     init: bool = typer.Option(False, "--init", help="Create your signing key now (otherwise it is created on your first approval)."),
+    workspace: Path | None = WorkspaceOpt,
 ) -> None:
     """Approval keys: where your signing key lives and which public keys are trusted.
 
@@ -431,20 +432,37 @@ def keys(
     $SHIFT_KEYS_DIR (default ~/.config/shift/keys), outside any workspace. The loader accepts a
     rule only if its approval verifies under a trusted key: the project's maintainer key
     (embedded; the shipped rules), your own, and the .pub files in the keys directory and its
-    trusted/ subdirectory.
+    trusted/ subdirectory. A keys directory inside the git checkout holding the workspace
+    (--workspace, $SHIFT_WORKSPACE or the current directory), or inside a workspace with a
+    rules/ but no checkout, is refused (--init, --trust fail) and its keys are not listed as
+    trusted: the loader ignores them for that workspace's rules.
     """
     import os
 
     from pipeline.atomic import atomic_write_bytes
+    from pipeline.authoring.workspace import Workspace
     from pipeline.rulekit import trust
 
     console = Console(highlight=False, soft_wrap=True)
     d = trust.keys_dir()
     try:
+        # the tree the loader and the approvals keep the keys out of, for this workspace's rules;
+        # none where there is neither a rules/ nor a checkout (e.g. run from the home directory)
+        rules_dir = Workspace.resolve(workspace).rules_dir
+        guard = trust.guarded_root(rules_dir)
+        if not rules_dir.is_dir() and not (guard / ".git").exists():
+            guard = None
+        try:
+            trust.check_outside_workspace(d, guard)
+            refused = None
+        except trust.TrustError as exc:
+            refused = exc
         if init:
-            signer = trust.local_signer(workspace=None)
+            signer = trust.local_signer(workspace=guard)
             console.print(f"signing key {signer.key_id}: {signer.path}", markup=False)
         if trust_file is not None:
+            if refused is not None:  # a key copied there would be ignored by the loader
+                raise refused
             if not Path(trust_file).is_file():
                 _fail(console, f"--trust {trust_file}: not a file (pass the .pub file of the key to trust)")
             pub = trust.parse_public(Path(trust_file).read_bytes(), str(trust_file))
@@ -457,15 +475,19 @@ def keys(
         src = "$SHIFT_KEYS_DIR" if os.environ.get("SHIFT_KEYS_DIR") else "default"
         console.print(f"keys directory: {d} ({src})", markup=False)
         priv = d / trust.SIGNING_KEY_NAME
-        if priv.is_file():
-            signer = trust.local_signer(create=False)
+        if refused is not None:
+            console.print(f"keys directory is inside the workspace {guard}: its keys are ignored "
+                          "(not trusted, not used to sign); set SHIFT_KEYS_DIR to a directory "
+                          "outside it", markup=False)
+        elif priv.is_file():
+            signer = trust.local_signer(workspace=guard, create=False)
             console.print(f"signing key: {signer.key_id} {priv} (public: {d / trust.SIGNING_PUB_NAME})",
                           markup=False)
         else:
             console.print("signing key: none yet (created on your first approval, or with --init)",
                           markup=False)
         console.print("trusted keys:", markup=False)
-        for k in trust.trusted_keys().values():
+        for k in trust.trusted_keys(workspace=guard).values():
             console.print(f"  {k.key_id}  {k.origin}", markup=False)
     except (trust.TrustError, OSError) as exc:
         _fail_escaped(console, str(exc))

@@ -10,7 +10,7 @@ from pipeline import sigint as _sigint
 
 #: More world processes than this only waits on each other (a scene is one task; mini has 10).
 MAX_WORKERS = 256
-PRESET_HELP = "mini (the 10 v1.0-mini scenes, seconds), small (~100 trainval scenes), full (all 850 trainval scenes)."
+PRESET_HELP = "mini (the 10 v1.0-mini scenes, seconds), small (154 trainval scenes), full (all 850 trainval scenes)."
 
 
 def world(
@@ -25,16 +25,16 @@ def world(
     force: bool = typer.Option(
         False,
         "--force",
-        help="Replace a non-empty --out (atomically, after the new world is complete).",
+        help="Replace a non-empty --out, once the new world is complete (two renames with Ctrl-C held: --out ends up with the old world or the new one, never a mix).",
     ),
     workers: int = typer.Option(
-        0, "--workers", min=0, max=MAX_WORKERS, help=f"Worker processes (0 = one per CPU, at most {MAX_WORKERS}). Output does not depend on it."
+        0, "--workers", min=0, max=MAX_WORKERS, help=f"Worker processes (0 = one per CPU, at most {MAX_WORKERS}). The output is identical for any value, except the workers and generation_seconds fields of shift_world/world.json."
     ),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Generate the synthetic world in nuScenes v1.0 + map-expansion 1.3 format.
 
-    Boston drives on the right over a grid with signalised and stop-sign junctions; the three Singapore maps drive on the left with curved roads, T-junctions, a yield merge, a roundabout and a five-leg junction. Traffic obeys hidden signal phases, stop signs, yields and pedestrians, except a small recorded fraction of violations (DIR/shift_world/violations.json). The result loads with NuScenes, NuScenesMap, PredictHelper and get_prediction_challenge_split unmodified; the write is atomic (a hidden sibling directory renamed at the end).
+    Boston drives on the right over a grid with signalised and stop-sign junctions; the three Singapore maps drive on the left with curved roads, T-junctions, a yield merge, a roundabout and a five-leg junction. Traffic obeys hidden signal phases, stop signs, yields and pedestrians, except a small recorded fraction of violations (DIR/shift_world/violations.json). The result loads with NuScenes, NuScenesMap, PredictHelper and get_prediction_challenge_split unmodified. It is written into a hidden sibling directory and renamed onto --out when complete (with --force: the old world is moved aside, the new one renamed in, the old one removed), so --out never holds a partial world.
     """
     try:
         # still under the start-up hold

@@ -1,18 +1,23 @@
-"""Entry point of a confined rule process: ``python -I -B -m pipeline.confine.child``.
+"""Entry point of a confined rule process: ``python -s -B -P -m pipeline.confine.child``, started
+by :mod:`pipeline.confine.executor` with an environment of its own (``PYTHONPATH`` = the
+directory holding this ``pipeline`` package, so the child imports the same trusted code).
 
-Sequence (each step before the next; rule code runs only after step 5):
+Sequence (each step before the next; rule code runs only after step 6):
 
 1. parent-death signal; the result channel becomes a private duplicate of fd 1, and fds 1 and 2
    point at /dev/null (a rule's prints go nowhere);
-2. read the INIT frame (rule id, source, limits) from stdin;
+2. read the INIT frame (rule id, source, limits) from stdin: the rule's source is held as bytes,
+   not compiled;
 3. import every trusted module a rule may use (after the lockdown nothing outside the
    interpreter's directories can be read, and as the private uid maybe not even those);
 4. :func:`pipeline.confine.lockdown.lock_down` (namespaces, uid drop, rlimits, Landlock,
    seccomp); a failure is reported as FATAL and the process exits;
-5. report READY with the applied layers, then compile and run the rule module; LOADED or FATAL;
-6. loop: MAP frames (a location's layers) and BATCH frames (contexts) in; RESULT frames out.
+5. report READY with the applied layers and wait for the parent's GO (the parent sends it only
+   when every required layer is there, else it kills the process);
+6. compile and run the rule module; LOADED or FATAL;
+7. loop: MAP frames (a location's layers) and BATCH frames (contexts) in; RESULT frames out.
 
-Everything from step 5 on is untrusted: whatever it writes, the parent validates.
+Everything from step 6 on is untrusted: whatever it writes, the parent validates.
 """
 
 from __future__ import annotations
@@ -89,7 +94,7 @@ def main() -> None:  # noqa: C901 - one linear sequence, kept in one place on pu
         send(wire.FATAL, 0, f"confinement failed: {exc}".encode()[: wire.MAX_TEXT])
         return
     send(wire.READY, 0, "\n".join(applied).encode("ascii"))
-    try:  # the parent checks the layers; without its GO no rule code is read
+    try:  # the parent checks the layers; without its GO the rule's source is never compiled
         kind, _ = recv()
     except EOFError:
         return

@@ -143,7 +143,7 @@ class RuleProcess:
                                     f"{wire.escape_text(payload.decode('utf-8', 'replace'))}")
         self.layers = payload.decode("ascii", "replace").split("\n")
         missing = missing_layers(self.layers, started_as_root=os.geteuid() == 0)
-        if missing:  # the child waits for GO before it reads the rule: nothing of it has run
+        if missing:  # the child waits for GO before it compiles the rule: nothing of it has run
             self.kill()
             return ConfinementError(
                 f"rule process for {self.rule.id} lacks the confinement layer(s) {missing} "

@@ -1,14 +1,16 @@
 """Kernel confinement that a rule process applies to itself before any rule code runs.
 
 Called once by :mod:`pipeline.confine.child` after it has imported the trusted modules (numpy,
-shapely, the rule kit) and before it reads the rule's source. Every layer is a kernel mechanism,
-so it binds code that is fully malicious (it does not rely on anything the rule can reach in
-Python):
+shapely, the rule kit). The rule's source has already arrived (as bytes, in the INIT frame) but
+is compiled only after the parent has checked the applied layers and sent GO. Every layer is a
+kernel mechanism, so it binds code that is fully malicious (it does not rely on anything the
+rule can reach in Python):
 
 ``pdeathsig``  the child is SIGKILLed when its parent dies (no orphans).
 ``netns``      new, empty network and IPC namespaces (``unshare(CLONE_NEWNET | CLONE_NEWIPC)``;
                as non-root inside a new user namespace): no interface but a down loopback, no
-               SysV object of anyone else.
+               SysV object of anyone else. Best effort, not in :data:`REQUIRED_LAYERS`: where
+               ``unshare`` is refused the process goes on without it (seccomp denies sockets).
 ``privdrop``   started as root: supplementary groups cleared, real/effective/saved uid and gid set
                to a private uid (``UID_BASE + pid``: no other process shares it); all
                capabilities go with uid 0, so the limits below bind; the parent-death signal is

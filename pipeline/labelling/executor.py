@@ -75,8 +75,9 @@ class DaskExecutor:
 
             n_workers = self.workers or os.cpu_count() or 1
             # The workers' statistical profiler samples every thread's stack each 10 ms; on a
-            # 2-core machine that costs the labelling ~5 % (ecosystem.md §6). The Nanny hands this
-            # config to the worker processes it spawns. The dashboard works, without its profile tab.
+            # 2-core machine that costs the labelling ~5 % (a 2-worker LocalCluster probe: 1.78-1.86x
+            # over one process with it on, 1.90-1.93x off). The Nanny hands this config to the
+            # worker processes it spawns. The dashboard works, without its profile tab.
             with dask.config.set({"distributed.worker.profile.enabled": False}):
                 cluster = LocalCluster(
                     processes=True,

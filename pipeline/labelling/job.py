@@ -2,10 +2,11 @@
 
 Layout and caching (the design behind resume and "a changed rule re-labels only that rule"):
 
-    <out>/cache/base-<base_key>/            everything that depends only on the *base*: the
-        base.json                             dataroot identity, the anchor config (K, pkl, seed),
-        samples.parquet, anchors.npy/.json    the raster config, the chunk size, the schema version
-        sample_failures.parquet
+    <out>/cache/base-<base_key>/            everything that depends only on the *base*
+        base.json                             (plan.base_key): the dataroot identity, the anchor
+        samples.parquet, anchors.npy/.json    config (K, pkl, seed, max_cover, standstill), the
+        sample_failures.parquet               raster config, the chunk size, --limit, --seed and
+                                              the schema version
         rasters/<split>-<shard>.npy (+ .done.json marker with the shard's failures)
         labels/rule=<id>/sha=<rule sha256[:16]>/split=<split>/part-<shard>.parquet (+ .done.json)
     <out>/<dataset_id>/                     the artifact of ARTIFACTS.md, assembled by hard links
@@ -77,6 +78,7 @@ from pipeline.labelling.plan import (
     ValidatedInputs,
     base_key,
     check_numbers,
+    content_settings,
     default_rules_dir,
     plan_chunks,
     validate_inputs,
@@ -120,7 +122,8 @@ def _say(cfg: BuildConfig, msg: str) -> None:
 
 
 def build(cfg: BuildConfig) -> BuildResult:
-    """Run the whole build; returns the dataset directory. Raises BuildError on bad input."""
+    """Run the whole build; returns a :class:`BuildResult` (the dataset directory, its id, its
+    manifest, the chunks run and skipped). Raises BuildError on bad input."""
     t_start = time.perf_counter()
     check_numbers(cfg)
     validated = validate_inputs(cfg)
@@ -174,7 +177,8 @@ def _build_locked(cfg: BuildConfig, validated: ValidatedInputs, raster: RasterCo
     with cache_file(out, base_dir, base_dir / "sample_failures.parquet"):  # read again when assembling
         pq.read_table(base_dir / "sample_failures.parquet")
 
-    ds_id = dataset_id(identity, aset.sha256, [(r.id, r.sha256) for r in rules], raster.as_dict())
+    ds_id = dataset_id(identity, aset.sha256, [(r.id, r.sha256) for r in rules], raster.as_dict(),
+                       content_settings(cfg, pkl_sha))
     ds_dir = out / ds_id
     if (ds_dir / "manifest.json").exists():
         published = read_manifest(ds_dir, rules)  # refused if a rule has changed its set since

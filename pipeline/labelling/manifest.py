@@ -13,6 +13,7 @@ from importlib import metadata
 from pathlib import Path
 
 from pipeline.atomic import atomic_target, atomic_write_bytes, atomic_write_json, tmp_path_for  # noqa: F401 (re-exported)
+from pipeline.hashing import file_sha256  # noqa: F401 (re-exported: job.py, tests)
 from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION
 
 
@@ -76,14 +77,6 @@ def canonical_hash(obj) -> str:
     return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
-def file_sha256(path: Path, block: int = 1 << 20) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(block):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _hash_files(files: list[Path], root: Path) -> str:
     return canonical_hash([[str(f.relative_to(root)), file_sha256(f)] for f in sorted(files)])
 
@@ -114,17 +107,25 @@ def dataroot_identity(dataroot: Path, version: str) -> dict:
     return {"version": version, "tables": _hash_files(tables, dataroot), "maps": _hash_files([*maps, pred], dataroot)}
 
 
-def dataset_id(identity: dict, anchors_sha: str, rules: list[tuple[str, str]], raster: dict) -> str:
-    """``ds-`` + 12 hex of the hash over everything that changes the dataset's content."""
-    return "ds-" + canonical_hash(
-        {
-            "dataroot": identity,
-            "anchors": anchors_sha,
-            "rules": sorted([list(r) for r in rules]),
-            "raster": raster,
-            "schema_version": ARTIFACT_SCHEMA_VERSION,
-        }
-    )[:12]
+def dataset_id(identity: dict, anchors_sha: str, rules: list[tuple[str, str]], raster: dict,
+               settings: dict | None = None) -> str:
+    """``ds-`` + 12 hex of the hash over every input and setting that changes the dataset's content:
+    the dataroot identity (tables and maps), the anchors' bytes, the rules (id, sha256), the
+    raster config, the schema version and ``settings``, the content-changing build settings
+    (:func:`pipeline.labelling.plan.content_settings`: ``--limit``, ``--seed``, ``--chunk-size``,
+    the anchor settings). Settings at their defaults are left out of the hash (an empty
+    ``settings`` adds nothing), so the ids of default builds stay stable: the same as before the
+    settings were hashed."""
+    payload = {
+        "dataroot": identity,
+        "anchors": anchors_sha,
+        "rules": sorted([list(r) for r in rules]),
+        "raster": raster,
+        "schema_version": ARTIFACT_SCHEMA_VERSION,
+    }
+    if settings:
+        payload["settings"] = settings
+    return "ds-" + canonical_hash(payload)[:12]
 
 
 

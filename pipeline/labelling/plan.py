@@ -5,7 +5,7 @@ chunks of which split still miss their raster shard or rule parts)."""
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import NamedTuple
 
@@ -170,6 +170,23 @@ def base_key(identity: dict, cfg: BuildConfig, raster: RasterConfig, pkl_sha: st
             "schema_version": ARTIFACT_SCHEMA_VERSION,
         }
     )[:16]
+
+
+#: The build settings that change a dataset's content besides those :func:`dataset_id` hashes by
+#: value (dataroot, anchors, rules, raster): the settings of :func:`base_key`. Not among them:
+#: where and how it runs (workers, scheduler, rules_dir, quiet) and max_rule_failures (it only
+#: decides whether the dataset is published).
+CONTENT_SETTINGS: tuple[str, ...] = ("anchors_k", "anchors_pkl", "max_cover", "standstill_anchor", "seed",
+                                     "chunk_size", "limit")
+
+
+def content_settings(cfg: BuildConfig, pkl_sha: str | None) -> dict:
+    """The :data:`CONTENT_SETTINGS` of ``cfg`` that differ from their :class:`BuildConfig`
+    defaults (``anchors_pkl`` as the sha256 of its content), for
+    :func:`pipeline.labelling.manifest.dataset_id`: a default build hashes none of them."""
+    defaults = {f.name: f.default for f in fields(BuildConfig)}
+    return {name: (pkl_sha if name == "anchors_pkl" else getattr(cfg, name))
+            for name in CONTENT_SETTINGS if getattr(cfg, name) != defaults[name]}
 
 
 def plan_chunks(samples: pa.Table, cfg: BuildConfig, dataroot: Path, rules_dir: Path, base_dir: Path, rules,

@@ -20,10 +20,12 @@ Note the devkit draws lanes with cv2 thickness 5 at every resolution (OpenCV pai
 stroke), so lanes look wider at coarse presets (10.5 m at the test preset).
 
 Speed: the devkit rebuilds every shapely polygon of a layer from its node tokens on every query
-(``extract_polygon``) and re-discretises every nearby lane's arcline path per sample; on the
-generated maps that is ~300 ms per raster at any resolution. :func:`cache_map_queries` memoises
-those two pure functions per map (geometry is immutable), leaving all of the devkit's drawing
-code untouched, so the rasters are pixel-identical to the plain devkit's (tested) and ~10x faster.
+(``extract_polygon``) and re-discretises every nearby lane's arcline path per sample.
+:func:`cache_map_queries` memoises those two pure functions per map (geometry is immutable),
+leaving all of the devkit's drawing code untouched, so the rasters are pixel-identical to the
+plain devkit's (tested) and ~2x faster than it. Memoised, the devkit renderer takes 41.7 / 44.1 /
+138.2 ms CPU per sample at the test / cpu / paper presets on the mini world, the fast one 3.76 /
+4.15 / 20.66 ms (bench/results/raster.md).
 """
 
 from __future__ import annotations

@@ -18,13 +18,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import pyarrow as pa
 
+from pipeline.devkit import VERSION_SPLITS, city_of  # noqa: F401 (VERSION_SPLITS: re-exported)
 from pipeline.labelling.anchors import NUM_STEPS
-
-#: The challenge splits of each devkit version, in sample_idx order.
-VERSION_SPLITS: dict[str, tuple[str, ...]] = {
-    "v1.0-mini": ("mini_train", "mini_val"),
-    "v1.0-trainval": ("train", "train_val", "val"),
-}
 
 #: Split -> role (train / val / test) as defined in ARTIFACTS.md; mini_train is split further.
 SPLIT_ROLE: dict[str, str] = {
@@ -41,10 +36,6 @@ MINI_VAL_FRACTION = 0.2
 FUTURE_SECONDS = 6.0
 
 NAN_VELOCITY, NAN_ACCELERATION, NAN_YAW_RATE = 1, 2, 4
-
-
-def city_of(location: str) -> str:
-    return "boston" if location.startswith("boston") else "singapore"
 
 
 def sanitize_state(velocity, acceleration, yaw_rate) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -134,8 +125,10 @@ def failures_table(failures: list[Failure]) -> pa.Table:
 def split_tokens(dataroot: str, version: str, limit: int | None = None) -> list[tuple[str, str]]:
     """[(split, token)] over the version's challenge splits, in split then file order.
 
-    ``limit``: keep ``limit`` tokens of each split, evenly strided over the split's token list so
-    that every scene (and the mini val scenes) stays represented (quick builds, tests, benches).
+    ``limit``: keep at most ``limit`` tokens of each split: every ``len // limit``-th token of the
+    split's token list (file order, scene after scene), the first ``limit`` of those (quick builds,
+    tests, benches). An even stride over tokens, not a per-scene selection: a scene with few
+    tokens may get none.
     """
     from pipeline.devkit import prediction_split
 

@@ -76,13 +76,14 @@ def _set_rows(manifest: dict) -> str:
 
 
 def compute_stats(ds_dir: str | Path) -> dict[str, tuple[list[str], list[tuple]]]:
-    """{table name: (column names, rows)} for the three questions of the issue (and a unified row).
+    """{table name: (column names, rows)}, four tables:
 
     - compliance: share of compliant anchors per rule x split x city;
     - activity: share of samples where the rule rules out at least one anchor, per rule x split;
     - informativeness: share of samples whose ground-truth anchor violates the rule (and the
       unified label, the AND over all rules, and each rule set's label, the AND over its rules:
-      rows ``(set <name>)`` from the manifest's ``rule_sets``), per rule x split.
+      rows ``(set <name>)`` from the manifest's ``rule_sets``), per rule x split;
+    - failures: the failed samples (failures.parquet) counted per stage x rule x error type.
     """
     ds_dir = Path(ds_dir)
     con, manifest = _connect(ds_dir)

@@ -4,7 +4,9 @@ the per-chunk task (a chunk's raster shard and rule label parts).
 A worker loads the devkit, the map indexes, the rules and the rasterizer once (``worker_state``)
 and writes its own cache files, so nothing but small summaries travels back to the client.
 Rules run through the confined executor of :mod:`pipeline.confine`, one locked-down process per
-rule, started once per worker.
+rule. A worker keeps one set of rule processes warm: they are started for the first chunk and
+restarted when a chunk needs another set of rules (its ``rules_todo``: after a changed rule or a
+partial resume, chunks may need different rules).
 """
 
 from __future__ import annotations
@@ -120,7 +122,8 @@ def _rasterizer(state: WorkerState, cfg: dict):
 
 def _rules(state: WorkerState, rules_dir: str, wanted: tuple[tuple[str, str], ...]):
     """The worker's warm, confined executor for these (id, sha256) rules: each rule in its own
-    locked-down process (:mod:`pipeline.confine`), started once per worker."""
+    locked-down process (:mod:`pipeline.confine`). One set per worker at a time: a chunk whose
+    rule set differs from the previous chunk's closes those processes and starts new ones."""
     key = (rules_dir, wanted)
     if key not in state.rules:
         from pipeline.confine import RuleExecutor

@@ -119,7 +119,7 @@ class Agents:
         is_vehicle / is_pedestrian / is_cyclist / is_static: [N] bool masks by category.
         is_stationary: [N] bool, speed < ``STATIONARY_SPEED`` over the last 0.5 s (the devkit's
             velocity is a backward difference: a vehicle that has just stopped still shows
-            some speed; see ``docs`` in rules/red_light.py).
+            some speed).
     """
 
     instance_tokens: np.ndarray
@@ -179,8 +179,12 @@ class RuleContext:
         anchors_global: [K, T, 2] anchors in the global frame.
         paths: [K] shapely LineStrings from the agent's current position through the T anchor
             points (global frame): the path the agent's centre would drive.
-        footprints: [K] shapely polygons swept by the agent's box along each path (the box
-            rotated along each segment, unioned), for rules about the vehicle's extent.
+        footprints: [K] shapely polygons approximating the area the agent's box sweeps along
+            each path, for rules about the vehicle's extent: a ribbon of the box's width along
+            the path extended by half the box length at both ends (built with one
+            ``shapely.polygons`` call; a ``buffer`` of the path only where a ribbon is invalid).
+            Not an exact union of boxes: the approximations are listed in
+            ``pipeline.rulekit.geometry.swept_footprints``.
     """
 
     location: str

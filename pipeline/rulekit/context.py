@@ -10,8 +10,9 @@ Two ways in:
 
 Both transform the K anchors to the global frame with one rotation matrix (the devkit's
 ``convert_local_coords_to_global`` convention, checked against it in the tests), build the K
-paths with one ``shapely.linestrings`` call and the K swept footprints with one
-``shapely.buffer`` call (see :func:`pipeline.rulekit.geometry.swept_footprints`).
+paths with one ``shapely.linestrings`` call and the K swept footprints as ribbons with one
+``shapely.polygons`` call (``shapely.buffer`` only for the few invalid ribbons; see
+:func:`pipeline.rulekit.geometry.swept_footprints` for what they approximate).
 """
 
 from __future__ import annotations

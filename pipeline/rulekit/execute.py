@@ -1,9 +1,10 @@
 """Run approved rules on RuleContexts: always through the confined executor.
 
-:func:`label_sample` / :func:`label_batch` keep one warm :class:`~pipeline.confine.RuleExecutor`
-per set of rules (keyed by id and content hash) for the life of the process, so repeated calls
-(golden scenes, benches, the trial's comparison against approved rules) do not pay the start-up
-of the rule processes each time. Nothing here imports or calls rule code in this process.
+:func:`label_sample` / :func:`label_batch` keep a warm :class:`~pipeline.confine.RuleExecutor`
+per set of rules (keyed by id and content hash), the 4 most recently used sets at most (the
+least recently used is closed when a fifth starts; all are closed at interpreter exit), so
+repeated calls (golden scenes, benches, the trial's comparison against approved rules) do not
+pay the start-up of the rule processes each time. Nothing here imports or calls rule code in this process.
 """
 
 from __future__ import annotations

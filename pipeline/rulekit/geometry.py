@@ -96,7 +96,7 @@ def swept_footprints(points: np.ndarray, headings: np.ndarray, length: float, wi
     the final box are inside), and offset by ``±width/2`` along each vertex's bisector normal; the
     left and right offset polylines form one ribbon polygon per anchor (one
     ``shapely.polygons`` call, ~1 ms for K = 415). Where a ribbon is invalid (its inner side
-    folds on a tight turn at low speed or a reversal) the exact ``buffer(width/2)`` of the
+    folds on a tight turn at low speed or a reversal) the ``buffer(width/2)`` of the
     extended path with flat caps and round joins is used instead (~30 µs each). The anchor is
     read as a polyline through its 0.5 s poses, so on curves the ribbon follows the chords: a box
     tangent to the true arc sticks out by up to (step turn angle) × L/4 at its corners (0.14 m
@@ -141,8 +141,9 @@ def step_box_corners(points: np.ndarray, headings: np.ndarray, length: float, wi
     over sub-``MIN_STEP_M`` steps). Plain numpy; :func:`step_boxes` makes them polygons.
 
     Used where *when* a box is somewhere matters (e.g. entering a crossing while it is
-    occupied); :func:`swept_footprints` is the exact union over the whole path. On curves the
-    rectangle follows the chord, like the footprints.
+    occupied); :func:`swept_footprints` covers the whole path at once (a ribbon, with the
+    approximations its docstring lists). On curves the rectangle follows the chord, like the
+    footprints.
     """
     p0, p1 = points[:, :-1], points[:, 1:]
     u = unit(headings[:, 1:])

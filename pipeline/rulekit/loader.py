@@ -10,7 +10,8 @@ Format (shared with the LLM authoring tool, which writes the same on approval)::
                                       (pipeline.rulekit.rule_sets: the known sets)
                            sha256 = "<hex sha256 of the .py file bytes>"
                            [provenance]
-                           source = "shipped" | "llm"
+                           source = "shipped" | "llm" | "hand-written"
+                                    (hand-written: a new rule `shift-rules pin` approved)
                            author = "..."
                            approved_by = "..."
                            approved_at = "2025-01-01T00:00:00Z"   # ISO 8601, UTC
@@ -45,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.atomic import atomic_write_bytes
+from pipeline.hashing import file_sha256
 from pipeline.rulekit.api import RuleContext
 from pipeline.rulekit.rule_sets import UnknownRuleSet, check_rule_set
 
@@ -95,8 +97,8 @@ class LoadedRule:
         return RuleSource(self.id, self.source, self.sha256)
 
 
-def sha256_file(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+#: The hex sha256 of a file's bytes (:func:`pipeline.hashing.file_sha256`, under its older name).
+sha256_file = file_sha256
 
 
 def _integrity(path: Path, problem: str) -> RuleIntegrityError:

@@ -141,8 +141,7 @@ def step_speeds(history_xy: np.ndarray) -> np.ndarray:
     h = np.asarray(history_xy, dtype=float)
     if h.ndim != 3 or h.shape[1] < 2:
         return np.zeros((len(h), 0))
-    d = h[:, :-1] - h[:, 1:]
-    return np.hypot(d[..., 0], d[..., 1]) / 0.5
+    return geo.step_speeds(h, dt=0.5)  # a step's length is the same in either direction
 
 
 def infer_red_lights(map_index: MapIndex, obs: Observed, lines: np.ndarray | None = None) -> SignalEstimate:

@@ -27,6 +27,7 @@ import numpy as np
 import shapely
 from shapely.geometry import LineString, Polygon
 
+from pipeline.devkit import city_of
 from pipeline.world import SIDE_DIR
 from pipeline.world.geometry import box_corners
 
@@ -217,7 +218,7 @@ def check_world(
         cross_tree = shapely.STRtree(m["cross"]) if m["cross"] else None
         div_tree = shapely.STRtree(m["dividers"]) if m["dividers"] else None
         junction_union = shapely.union_all(m["junctions"]) if m["junctions"] else None
-        city = "boston" if loc.startswith("boston") else "singapore"
+        city = city_of(loc)
         track: dict[str, list] = defaultdict(
             list
         )  # instance -> [(sample idx, x, y, yaw, w, l, polygon)]

@@ -1,4 +1,4 @@
-"""Generate a world: maps, parallel scene simulation, streamed table writing, atomic publish."""
+"""Generate a world: maps, parallel scene simulation, streamed table writing, publish by rename."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from functools import cache
 from pathlib import Path
 
 from pipeline import sigint
+from pipeline.devkit import city_of
 from pipeline.progress import counting_progress
 from pipeline.world import GENERATOR_VERSION, SIDE_DIR
 from pipeline.world.cities import LOCATIONS, build_map
@@ -111,7 +112,7 @@ def _results(n: int, workers: int) -> Iterator[tuple]:
         yield from pool.imap(_scene_job, range(n), chunksize=1)
 
 
-# ---- validation and atomic output --------------------------------------------------------------
+# ---- validation and the published output -------------------------------------------------------
 def check_target(out: Path | None, preset: str, force: bool) -> Path:
     if out is None or str(out).strip() == "":
         raise WorldError(
@@ -140,6 +141,8 @@ def check_target(out: Path | None, preset: str, force: bool) -> Path:
 
 
 def _write_json(path: Path, obj) -> None:
+    """Plain (not :mod:`pipeline.atomic`) write: every file of a world is written inside the hidden
+    temp directory that :func:`generate_world` publishes by rename, so none is visible half-written."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w") as fh:
         json.dump(obj, fh, separators=(",", ":"))
@@ -237,7 +240,7 @@ def write_world(tmp: Path, preset: Preset, seed: int, workers: int, progress: bo
     side = tmp / SIDE_DIR
     _write_json(side / "violations.json", violations)
     _write_json(side / "signal_phases.json", phases)
-    n_samples = sum(40 for _ in preset.scenes)
+    n_samples = sum(sim_config(preset, seed, s.name).n_samples for s in preset.scenes)
     elapsed = time.time() - t_start
     world = {
         "preset": preset.name,
@@ -251,7 +254,7 @@ def write_world(tmp: Path, preset: Preset, seed: int, workers: int, progress: bo
             {
                 "name": s.name,
                 "location": s.location,
-                "city": "boston" if s.location.startswith("boston") else "singapore",
+                "city": city_of(s.location),
                 "split": s.split,
                 "token": tok("scene", seed, s.name),
             }
@@ -281,9 +284,10 @@ def _progress(enabled: bool):
     return counting_progress("scenes", enabled)
 
 
-def _clean_stale(out: Path) -> None:
-    """Remove partial outputs of earlier interrupted runs on the same target (dead pids only)."""
-    for p in out.parent.glob(f".{out.name}.partial-*"):
+def _dead_siblings(out: Path, kind: str) -> list[Path]:
+    """``.<out>.<kind>-<pid>-<hex>`` siblings of ``out`` whose process is gone (oldest name first)."""
+    dead = []
+    for p in sorted(out.parent.glob(f".{out.name}.{kind}-*")):
         try:
             pid = int(p.name.rsplit("-", 2)[-2])
         except (ValueError, IndexError):
@@ -291,9 +295,54 @@ def _clean_stale(out: Path) -> None:
         try:
             os.kill(pid, 0)
         except ProcessLookupError:
-            shutil.rmtree(p, ignore_errors=True)
+            dead.append(p)
         except PermissionError:
             pass
+    return dead
+
+
+def _clean_stale(out: Path) -> None:
+    """Clean up after earlier runs on the same target that died (dead pids only): remove their
+    partial outputs (``.partial-*``) and the previous worlds they had moved aside (``.old-*``);
+    a run killed between its two renames left ``out`` missing and the previous world in
+    ``.old-*``: that one is renamed back onto ``out`` first."""
+    for p in _dead_siblings(out, "partial"):
+        shutil.rmtree(p, ignore_errors=True)
+    old = _dead_siblings(out, "old")
+    if old and not out.exists():
+        with sigint.held():
+            old.pop().rename(out)
+    for p in old:
+        shutil.rmtree(p, ignore_errors=True)
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Rename the complete world ``tmp`` onto ``out``, with SIGINT held throughout.
+
+    ``out`` missing: one rename. ``out`` present (``--force``): two renames (``out`` to a hidden
+    ``.<out>.old-<pid>-<hex>``, then ``tmp`` to ``out``), then the old world is removed. If the
+    second rename fails, the old world is renamed back and the error raised; if the process dies
+    between the two, the next run on ``out`` renames it back (:func:`_clean_stale`). So ``out``
+    holds the old world or the new one, never a mix, though for a moment it may be missing. A
+    Ctrl-C during the publish is dropped: once it is done, the new world is complete and in
+    place (or the old one is back and the error raised)."""
+    pushed = sigint.hold()
+    try:
+        old = None
+        if out.exists():
+            old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+            out.rename(old)
+        try:
+            tmp.rename(out)
+        except BaseException:
+            if old is not None:
+                old.rename(out)
+            raise
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if pushed:
+            sigint.restore()
 
 
 def generate_world(
@@ -305,30 +354,29 @@ def generate_world(
     progress: bool = False,
     scene_limit: int | None = None,
 ) -> WorldSummary:
-    """Generate the world of ``preset`` into ``out`` atomically.
+    """Generate the world of ``preset`` into ``out``, published only when complete.
 
-    Everything is written into a hidden sibling directory which is renamed onto ``out`` only
-    when complete, so an interrupted run never leaves a dataset the devkit would read.
-    ``scene_limit`` keeps only the first N scenes of the preset (quick checks; the scenes that
-    are kept are identical to the full preset's). The output is identical for any ``workers``.
+    Everything is written into a hidden sibling directory (``.<out>.partial-<pid>-<hex>``) which
+    is renamed onto ``out`` only when complete, so an interrupted run never leaves a dataset the
+    devkit would read. A new ``out`` is one rename; replacing one (``force``) is two, with
+    SIGINT held, see :func:`_publish`: ``out`` ends up holding the old world or the new one,
+    never a mix. ``scene_limit`` keeps only the first N scenes of the preset (quick checks; the
+    scenes that are kept are identical to the full preset's). The output is byte-identical for
+    any ``workers``, except the ``workers`` and ``generation_seconds`` fields of world.json.
     """
-    out = check_target(Path(out) if out is not None else None, preset, force)
+    out = Path(out) if out is not None else None
+    if out is not None and str(out).strip() != "":
+        _clean_stale(out)  # first: a previous world it puts back must be --force'd like any other
+    out = check_target(out, preset, force)
     p = get_preset(preset)
     if scene_limit is not None:
         p = replace(p, scenes=p.scenes[: max(1, int(scene_limit))])
     workers = max(1, min(int(workers if workers is not None else (os.cpu_count() or 1)), len(p.scenes)))
-    _clean_stale(out)
     tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     tmp.mkdir()
     try:
         summary = write_world(tmp, p, seed, workers, progress)
-        old = None
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
-            out.rename(old)
-        tmp.rename(out)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        _publish(tmp, out)
     except BaseException:
         with sigint.held():  # a second Ctrl-C must not leave half of it behind
             shutil.rmtree(tmp, ignore_errors=True)

@@ -11,9 +11,8 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+from pipeline.devkit import VERSION_SPLITS, city_of
 from pipeline.world import SIDE_DIR
-
-SPLITS = {"v1.0-mini": ("mini_train", "mini_val"), "v1.0-trainval": ("train", "train_val", "val")}
 
 
 def summarize_world(dataroot: str | Path, version: str | None = None) -> dict:
@@ -21,16 +20,16 @@ def summarize_world(dataroot: str | Path, version: str | None = None) -> dict:
 
     dataroot = Path(dataroot)
     if version is None:
-        version = next((v for v in SPLITS if (dataroot / v).is_dir()), None)
+        version = next((v for v in VERSION_SPLITS if (dataroot / v).is_dir()), None)
         if version is None:
             raise FileNotFoundError(f"no v1.0-mini or v1.0-trainval tables under {dataroot}")
     nusc = load_nuscenes(dataroot, version)
     city_of_scene = {}
     for sc in nusc.scene:
         loc = nusc.get("log", sc["log_token"])["location"]
-        city_of_scene[sc["token"]] = "boston" if loc.startswith("boston") else "singapore"
+        city_of_scene[sc["token"]] = city_of(loc)
     pred: dict[str, dict[str, int]] = {}
-    for split in SPLITS.get(version, ()):
+    for split in VERSION_SPLITS.get(version, ()):
         c = Counter()
         for token in prediction_split(split, dataroot):
             sample = nusc.get("sample", token.split("_")[1])

@@ -1,7 +1,8 @@
 """nuScenes v1.0 table records for a simulated scene, plus the global tables.
 
-Only the fields the devkit reads are written (see shared/reference/nuscenes_devkit.md,
-"schema minimum"), with realistic values: 32-hex tokens, microsecond timestamps, quaternions
+Only the fields the devkit reads are written (``NuScenes`` loads the 13 mandatory tables of
+``generate.MANDATORY_TABLES`` and resolves the map, log, instance/category and sensor
+references at load; the prediction helper and the map API read a few fields more), with realistic values: 32-hex tokens, microsecond timestamps, quaternions
 [w, x, y, z], sizes [w, l, h], one LIDAR_TOP key frame per sample with its ego pose.
 """
 

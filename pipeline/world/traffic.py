@@ -288,7 +288,9 @@ class Scene:
 
     @staticmethod
     def _pending(alive: list[Vehicle]) -> dict[str, list]:
-        """Pending junction events per junction: vehicle -> (event, distance to stop line)."""
+        """Pending junction events: junction key -> list of (vehicle, event, distance from the
+        vehicle's front to the event's stop line): per vehicle only its next event (neither
+        acquired nor passed), and only when that is within 90 m."""
         pending: dict[str, list] = {}
         for v in alive:
             for ev in v.jevents:

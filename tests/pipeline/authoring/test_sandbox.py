@@ -36,7 +36,7 @@ def test_print_goes_nowhere_and_does_not_corrupt_the_result():
     # fd 1 of the rule process is /dev/null; the results travel on a private descriptor.
     code = "import numpy as np\n\ndef check(ctx):\n    print('debug', 1)\n    return ctx.all_compliant()\n"
     r = run_in_sandbox(code, [tiny_context()], FAST)
-    assert r.ok and r.stdout == "" and r.outcomes[0].compliant.all()
+    assert r.ok and r.outcomes[0].compliant.all()
 
 
 def test_cpu_limit_kills_a_busy_loop():

@@ -268,3 +268,37 @@ def test_a_deeply_nested_toml_is_one_integrity_error(tmp_path):
     toml.write_text(toml.read_text() + "x = " + "[" * 2000 + "]" * 2000 + "\n")
     with pytest.raises(RuleIntegrityError, match="not valid TOML"):
         load_rules(rules)
+
+
+def test_keys_command_keeps_a_keys_dir_inside_the_checkout_out(tmp_path: Path, monkeypatch) -> None:
+    """`keys` applies the loader's guard: a keys directory inside the checkout holding the
+    workspace's rules/ gets no signing key from --init, and a key planted there is not listed as
+    trusted (the loader ignores it), whether the workspace is the cwd or --workspace."""
+    repo = tmp_path / "repo"
+    (repo / ".git").mkdir(parents=True)
+    (repo / "rules").mkdir()
+    inside = repo / "keys"
+    monkeypatch.setenv("SHIFT_KEYS_DIR", str(inside))
+    monkeypatch.delenv("SHIFT_WORKSPACE", raising=False)
+    monkeypatch.chdir(repo)
+    r = CliRunner().invoke(app, ["keys", "--init"])
+    assert r.exit_code == 2 and "inside the workspace" in r.output, r.output
+    assert not (inside / trust.SIGNING_KEY_NAME).exists()
+    trust.create_signing_key(inside)
+    planted = trust.key_id_of(trust._load_private(inside / trust.SIGNING_KEY_NAME).public_key())
+    for args in ([], ["--workspace", str(repo)]):
+        r = CliRunner().invoke(app, ["keys", *args])
+        assert r.exit_code == 0, r.output
+        assert planted not in r.output and "its keys are ignored" in r.output
+        assert next(iter(trust.MAINTAINER_KEYS)) in r.output
+    assert planted not in trust.trusted_keys(workspace=trust.guarded_root(repo / "rules"))  # what the loader sees
+    other = trust.create_signing_key(tmp_path / "other").parent / trust.SIGNING_PUB_NAME
+    r = CliRunner().invoke(app, ["keys", "--trust", str(other)])  # it would be ignored there too
+    assert r.exit_code == 2 and "inside the workspace" in r.output and not (inside / "trusted").exists()
+    # a directory with neither rules/ nor a checkout (a home directory) guards nothing
+    home = tmp_path / "home"
+    monkeypatch.setenv("SHIFT_KEYS_DIR", str(home / ".config" / "shift" / "keys"))
+    home.mkdir()
+    monkeypatch.chdir(home)
+    r = CliRunner().invoke(app, ["keys", "--init"])
+    assert r.exit_code == 0 and (home / ".config" / "shift" / "keys" / trust.SIGNING_KEY_NAME).is_file(), r.output

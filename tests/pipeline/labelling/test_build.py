@@ -401,3 +401,51 @@ def test_a_serial_build_stops_its_rule_processes(mini_world, tmp_path, monkeypat
     with pytest.raises(RuntimeError, match="simulated chunk failure"):
         build(_cfg(mini_world, tmp_path / "b", limit=8))
     assert _rule_processes_of_this_process() - before == set()
+
+
+def test_dataset_id_hashes_the_settings_that_are_off_their_defaults():
+    """The id covers every content-changing setting; those at their defaults are left out, so a
+    default build keeps the id it had before the settings were hashed (pinned below)."""
+    from dataclasses import replace
+
+    from pipeline.labelling.manifest import dataset_id
+    from pipeline.labelling.plan import content_settings
+
+    args = ({"version": "v1.0-mini", "tables": "t", "maps": "m"}, "a" * 64,
+            [("red_light", "s"), ("drivable_area", "d")], {"preset": "cpu"})
+    default = BuildConfig(dataroot="d", version="v1.0-mini", out="o")
+    assert content_settings(default, None) == {}
+    assert dataset_id(*args, content_settings(default, None)) == dataset_id(*args) == "ds-9e5857839c81"
+    for change in ({"limit": 100}, {"seed": 1}, {"chunk_size": 32}, {"anchors_k": 64},
+                   {"max_cover": 100}, {"standstill_anchor": False}):
+        settings = content_settings(replace(default, **change), None)
+        assert settings == change and dataset_id(*args, settings) != dataset_id(*args)
+    assert content_settings(replace(default, anchors_pkl="a/epsilon_4.pkl"), "f" * 64) == {"anchors_pkl": "f" * 64}
+    # where and how a build runs is not content
+    assert content_settings(replace(default, workers=2, scheduler="tcp://h:1", rules_dir="x", quiet=True,
+                                    max_rule_failures=0.5), None) == {}
+
+
+def test_a_build_with_other_content_settings_is_a_dataset_of_its_own(mini_world, tmp_path):
+    """--limit and --chunk-size change the samples (which tokens; each one's raster shard and
+    row), not the anchors: such a build gets its own id and is built, never answered with the
+    earlier dataset as "already built". A fixed anchor set (--anchors-pkl) keeps the anchors'
+    bytes equal across the builds (beside the inputs, they alone used to decide the id)."""
+    import pickle
+
+    t = np.arange(1, 13, dtype=np.float32) * 0.5
+    lattice = [np.stack([np.zeros(12, np.float32), v * t], axis=-1) for v in range(6)]  # straight ahead
+    pkl = tmp_path / "lattice.pkl"
+    pkl.write_bytes(pickle.dumps(lattice))
+    out = tmp_path / "out"
+    kw = dict(rules=("drivable_area",), anchors_pkl=str(pkl))
+    first = build(_cfg(mini_world, out, **kw))
+    fewer = build(_cfg(mini_world, out, limit=LIMIT // 2, **kw))
+    assert fewer.dataset_id != first.dataset_id and fewer.chunks_run > 0
+    assert fewer.manifest["config"]["limit"] == LIMIT // 2
+    assert sum(fewer.manifest["counts"]["samples"].values()) < sum(first.manifest["counts"]["samples"].values())
+    wider = build(_cfg(mini_world, out, chunk_size=2 * CHUNK, **kw))
+    assert wider.dataset_id not in (first.dataset_id, fewer.dataset_id) and wider.chunks_run > 0
+    assert max(pq.read_table(wider.dataset_dir / "samples.parquet").column("raster_row").to_pylist()) == 2 * CHUNK - 1
+    again = build(_cfg(mini_world, out, **kw))  # the first settings again: that dataset, already built
+    assert again.dataset_id == first.dataset_id and again.chunks_run == 0

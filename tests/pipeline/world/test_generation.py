@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import filecmp
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -175,3 +176,94 @@ def test_cli_writes_a_world(tmp_path, monkeypatch):
         ],
     )
     assert res.exit_code == 0, res.output
+
+
+def _world_files(root: Path) -> dict[str, bytes]:
+    return {f: (root / f).read_bytes() for f in _tree(root) if f != "shift_world/world.json"}
+
+
+def test_force_restores_the_old_world_when_the_second_rename_fails(tmp_path, monkeypatch):
+    """--force moves the old world aside, then renames the new one in: when that second rename
+    fails, the old world is put back and nothing hidden is left beside it."""
+    target = tmp_path / "w"
+    gen.generate_world(target, "mini", workers=1, scene_limit=1)
+    before = _world_files(target)
+    real = Path.rename
+
+    def rename(self, dst):
+        if self.name.startswith(".w.partial-"):
+            raise OSError(28, "No space left on device", str(dst))
+        return real(self, dst)
+
+    monkeypatch.setattr(Path, "rename", rename)
+    with pytest.raises(OSError):
+        gen.generate_world(target, "mini", seed=5, workers=1, scene_limit=1, force=True)
+    assert _world_files(target) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w"]
+
+
+def test_force_holds_ctrl_c_over_the_renames(tmp_path, monkeypatch):
+    """A Ctrl-C between the two renames of --force does not stop the publish half-way: the new
+    world is in place and the old one removed (a KeyboardInterrupt there used to leave --out
+    missing, the old world in a hidden .old-* directory)."""
+    import signal
+
+    target = tmp_path / "w"
+    gen.generate_world(target, "mini", workers=1, scene_limit=1)
+    before = _world_files(target)
+    real = Path.rename
+
+    def rename(self, dst):
+        out = real(self, dst)
+        if Path(dst).name.startswith(".w.old-"):
+            signal.raise_signal(signal.SIGINT)  # the Ctrl-C lands right after the first rename
+        return out
+
+    monkeypatch.setattr(Path, "rename", rename)
+    try:
+        gen.generate_world(target, "mini", seed=5, workers=1, scene_limit=1, force=True)
+    except KeyboardInterrupt:  # (not re-raised: it would stop the whole test session)
+        pytest.fail(f"the Ctrl-C stopped the publish half-way: {sorted(p.name for p in tmp_path.iterdir())}")
+    after = _world_files(target)
+    assert after.keys() == before.keys() and after != before  # seed 5: the new world
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["w"]
+
+
+def _dead_pid() -> int:
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", "pass"])
+    p.wait()
+    return p.pid
+
+
+def test_old_worlds_left_by_a_dead_run_are_restored_or_removed(tmp_path):
+    """A run killed between the renames of --force left --out missing and the previous world in
+    .<out>.old-<pid>-*: the next run puts it back (so it still needs --force to be replaced); one
+    left beside a complete --out is removed, like a dead run's .partial-*."""
+    target = tmp_path / "w"
+    gen.generate_world(target, "mini", workers=1, scene_limit=1)
+    before = _world_files(target)
+    pid = _dead_pid()
+    target.rename(tmp_path / f".w.old-{pid}-0123abcd")
+    with pytest.raises(gen.WorldError, match="--force"):
+        gen.generate_world(target, "mini", seed=5, workers=1, scene_limit=1)
+    assert _world_files(target) == before and sorted(p.name for p in tmp_path.iterdir()) == ["w"]
+    (tmp_path / f".w.old-{pid}-4567cdef").mkdir()
+    (tmp_path / f".w.partial-{pid}-89abcdef").mkdir()
+    (tmp_path / f".w.old-{os.getpid()}-00000000").mkdir()  # a live process's: left alone
+    gen.generate_world(target, "mini", seed=5, workers=1, scene_limit=1, force=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f".w.old-{os.getpid()}-00000000", "w"]
+
+
+def test_world_json_counts_the_samples_the_sim_config_makes(tmp_path, monkeypatch):
+    """counts.samples is each scene's SimConfig.n_samples (a preset's sim may change it), not 40."""
+    from dataclasses import replace
+
+    real = gen.get_preset
+    monkeypatch.setattr(gen, "get_preset", lambda name: replace(real(name), sim={**real(name).sim, "n_samples": 24}))
+    s = gen.generate_world(tmp_path / "w", "mini", workers=1, scene_limit=2)
+    samples = json.loads((tmp_path / "w" / "v1.0-mini" / "sample.json").read_text())
+    world = json.loads((tmp_path / "w" / "shift_world" / "world.json").read_text())
+    assert len(samples) == 2 * 24 == s.samples == world["counts"]["samples"]
