@@ -41,7 +41,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from model.heads import mc_noise  # noqa: E402
-from model.heads.predictive import _block_rows, het_softmax_fast, het_softmax_plain  # noqa: E402
+from model.heads.predictive import block_rows, het_softmax_fast, het_softmax_plain  # noqa: E402
 from model.network import AnchorClassifier  # noqa: E402
 
 K, D, HIDDEN, R, S, SF = 415, 1024, 4096, 10, 1000, 64
@@ -85,7 +85,7 @@ def head_breakdown(het, soft, h: torch.Tensor, repeats: int) -> dict[str, float]
     noise = mc_noise(0, S, K, R)
     args = (q["mu"], q["gp_scale"], q["v"], q["diag_scale"])
     m, g, vt, dsc = q["mu"], q["gp_scale"][:, None, None], q["v"].transpose(1, 2), q["diag_scale"]
-    sb = _block_rows(S, K)
+    sb = block_rows(S, K)
 
     def sampling():  # the utilities alone, as het_softmax_fast builds them (no exp / softmax)
         for j in range(0, S, sb):

@@ -27,7 +27,6 @@ plain JSON values (so ``torch.load(path, weights_only=True)`` reads the whole of
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ import torch
 from torch import nn
 
 from model.config import Config
+from model.data.schema import anchors_sha256  # re-exported: the checkpoint meta's anchors digest
 from model.runtime import first_line
 from model.spectral_norm import load_power_iteration_state
 from model.training.errors import TrainingError
@@ -45,12 +45,6 @@ __all__ = ["CHECKPOINT_FORMAT", "anchors_sha256", "checkpoint_meta", "load_check
            "read_checkpoint_meta", "read_run_json", "remove_stale_temps", "stage_fix"]
 
 CHECKPOINT_FORMAT = 1
-
-
-def anchors_sha256(anchors: torch.Tensor | np.ndarray) -> str:
-    """sha256 of the anchors as contiguous float32 bytes (the pipeline's anchors.json digest)."""
-    a = anchors.detach().cpu().numpy() if isinstance(anchors, torch.Tensor) else np.asarray(anchors)
-    return hashlib.sha256(np.ascontiguousarray(a, dtype=np.float32).tobytes()).hexdigest()
 
 
 def checkpoint_meta(cfg: Config, anchors: torch.Tensor, task: str) -> dict[str, Any]:

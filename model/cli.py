@@ -1,7 +1,8 @@
 """`shift-train`: train, evaluate and run the paper's experiments on `shift-label build` artifacts.
 
-Every command takes a preset (`--preset cpu-small|paper|path.toml`) and any number of
-`--set section.key=value` overrides; the resolved config is saved in the run directory. Bad input
+The training and experiment commands (stage1, stage2, run, experiment) take a preset
+(`--preset cpu-small|paper|path.toml`) and any number of `--set section.key=value` overrides; the
+resolved config is saved in the run directory (evaluate and export read it from there). Bad input
 (a missing artifact dir, a schema mismatch, an unknown model or preset, a bad override) prints one
 line naming the problem and the fix, and exits with status 2.
 """
@@ -246,6 +247,18 @@ def _interrupted(msg: str) -> None:
     raise typer.Exit(130) from None
 
 
+_TRAINING_COMMANDS = ("stage1", "stage2", "run")
+
+
+def _rerun_hint(command: str) -> str:
+    """How to carry on after a failed write in ``command`` (the function name of a command)."""
+    if command in _TRAINING_COMMANDS:
+        return "re-run the same command with --resume"
+    if command == "experiment":
+        return "re-run the same command (it resumes by default; --fresh retrains)"
+    return "re-run the same command"
+
+
 def _guard(fn):
     """Turn the known bad-input errors into one line + exit 2 (others keep their traceback)."""
 
@@ -265,7 +278,7 @@ def _guard(fn):
                 fail(str(e) if not isinstance(e, FileNotFoundError) else f"file not found: {e.filename or e}")
             if isinstance(e, OSError):  # any other IO failure: one line, not a traceback
                 fail(f"{e.filename or 'I/O'}: {e.strerror or e}; check the path, the free space and the permissions "
-                      "(finished files are intact: re-run the same command with --resume)")
+                      f"(finished files are intact: {_rerun_hint(fn.__name__)})")
             raise
 
     return wrapped
@@ -377,7 +390,7 @@ def experiment(
     rows: str = typer.Option(None, "--rows", help="Comma-separated row slugs or model names to run (default all)."),
     fresh: bool = typer.Option(False, "--fresh", help="Retrain even where finished runs exist."),
     jobs: int = typer.Option(1, "--jobs", "-j", help="Runs trained in parallel processes (>= 1, at most 4 per CPU "
-                             "core; 2 on a 2-core machine).", callback=at_least(1, "--jobs", max_jobs(),
+                             "core; 2 is right for a 2-core machine).", callback=at_least(1, "--jobs", max_jobs(),
                                                                           " (4 per CPU core)")),
     eval_seed: int = typer.Option(0, "--eval-seed", help="Evaluation seed of every run's Monte-Carlo passes.",
                                   callback=seed_check("--eval-seed")),
@@ -463,8 +476,8 @@ def export(
 
     if fmt != "nuscenes":
         raise ConfigError(f"--format {fmt!r}: the only format is nuscenes")
-    if role not in ("train", "val", "test"):
-        raise ConfigError(f"--role {role!r}: choose train, val or test")
+    if role not in ROLES:
+        raise ConfigError(f"--role {role!r}: choose {', '.join(ROLES[:-1])} or {ROLES[-1]}")
     path = out if out is not None else Path(run_dir) / "eval" / f"nuscenes_{role}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     with progress_bar(quiet, "export") as bar:

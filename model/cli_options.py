@@ -15,6 +15,7 @@ from rich.console import Console
 from rich.markup import escape
 
 from model.config import MAX_SEED, MODELS, Config
+from model.data.schema import ROLES
 
 __all__ = ["ARTIFACTS_WHAT", "ArtifactsOpt", "DeviceOpt", "ModelOpt", "OutOpt", "PresetOpt",
            "PrintConfigOpt", "QuietOpt", "ROLES", "ResumeOpt", "SeedOpt", "SetOpt",
@@ -109,12 +110,10 @@ DeviceOpt = typer.Option(None, "--device", help="auto | cpu | cuda[:N] (run.devi
 ResumeOpt = typer.Option(False, "--resume", help="Continue an interrupted run from its last checkpoint.")
 QuietOpt = typer.Option(False, "--quiet", "-q", help="No progress bars.")
 TensorboardOpt = typer.Option(False, "--tensorboard", help="Also log the training curves for TensorBoard "
-                              "(run.tensorboard): OUT/<stage>/tensorboard; needs the tensorboard package.")
+                              "(run.tensorboard): OUT/stage1/task<i>-<name>/tensorboard and OUT/stage2/tensorboard "
+                              "(stage1: OUT/task<i>-<name>/tensorboard); needs the tensorboard package.")
 PrintConfigOpt = typer.Option(False, "--print-config", help="Print the resolved config (preset + --set, as TOML) "
                               "on stdout and exit without training.")
-
-
-ROLES = ("train", "val", "test")
 
 
 def fail(msg: str) -> None:

@@ -40,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "MAX_SEED",
     "MODELS",
     "TRUNK_KEYS",
     "Config",
@@ -47,11 +48,15 @@ __all__ = [
     "ConfigKey",
     "ModelConfig",
     "ModelSpec",
+    "Stage1Config",
+    "StageConfig",
     "available_presets",
+    "config_from_dict",
     "config_hash",
     "dump_toml",
     "load_config",
     "model_keys",
+    "parse_override",
     "register_model",
     "unregister_model",
 ]
@@ -171,7 +176,7 @@ class RunConfig:
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
     amp: bool = True  # autocast (bf16/fp16) on CUDA only; ignored on CPU
-    deterministic: bool = True  # torch.use_deterministic_algorithms on CPU; cudnn.deterministic on GPU
+    deterministic: bool = True  # use_deterministic_algorithms(warn_only=True) on every device + cudnn flags
     threads: int = 0  # torch intra-op threads; 0 = torch default
     progress: bool = True  # rich progress bars
     tensorboard: bool = False  # also write the training curves to <stage dir>/tensorboard (model.curves)
@@ -250,9 +255,9 @@ class Stage2Config(StageConfig):
     lr_by_fraction: dict[str, float] = field(
         default_factory=lambda: {"1.0": 0.02, "0.5": 0.0005, "0.1": 0.0001}
     )
-    lambda_gp: float = 35.0  # λ_GP: temper of the GP prior (paper Eq. 3)
-    lambda_nn: float = 2.8  # λ_NN: feature-extractor L2 to the prior weights (Eq. 5)
-    gamma_gp: float = 1.0  # γ_GP: posterior precision starts at γ Σ̃⁻¹ (Eq. 4)
+    lambda_gp: float = 35.0  # λ_GP: temper of the GP prior (paper Eq. 2)
+    lambda_nn: float = 2.8  # λ_NN: feature-extractor L2 to the prior weights (Eq. 4)
+    gamma_gp: float = 1.0  # γ_GP: posterior precision starts at γ Σ̃⁻¹ (Eq. 3)
     init_from_prior: bool = True  # False = random init (the reference's behaviour; ablation)
 
     def resolved_lr(self, fraction: float) -> float:

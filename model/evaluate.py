@@ -5,12 +5,14 @@ stage-2 model (`stage2/best.pt`), streams the test role through `model.metrics.M
 (with every rule of the artifacts for the violation rates) and writes `eval/`:
 
 - metrics.json: all metrics, the sample count, the evaluation seed (`eval_seed`), latency and
-  throughput; with ``eval.calibrate="temperature"`` the NLL/ECE/entropy columns are those of the
-  predictive distribution after post-hoc temperature scaling (``model.calibration``, T fitted on
-  the validation role, recorded as ``posthoc_temperature``), and ``NLL_raw`` / ``ECE_raw`` keep
-  the uncalibrated values; ``by_city`` repeats the main metrics per city; ``calibration``
-  breaks the top-1 ECE (raw and after T) down by standstill / moving / city and confidence bin
-  on the main metrics' samples (``model.calibration_breakdown``); ``prior_quality``
+  throughput; with ``eval.calibrate="temperature"`` the columns computed from the probabilities
+  (NLL, ECE, confidence, rule-violation mass) are those of the predictive distribution after
+  post-hoc temperature scaling (``model.calibration``, T fitted on the validation role, recorded
+  as ``posthoc_temperature``), and ``NLL_raw`` / ``ECE_raw`` keep the uncalibrated values; the
+  uncertainty columns (aleatoric, epistemic, mutual information) are the head's raw outputs, not
+  temperature-scaled; ``by_city`` repeats the main metrics per city; ``calibration`` breaks the
+  top-1 ECE (raw and after T) down by standstill / moving / city and confidence bin on the main
+  metrics' samples (``model.calibration_breakdown``); ``prior_quality``
   (runs with a stage-1 prior) scores the prior's compliance probabilities on the validation rule
   labels (``model.prior_quality``);
 - per_sample.parquet: one row per test sample (``model.per_sample.PER_SAMPLE_DOC``), the input of the paired
@@ -31,11 +33,14 @@ metrics are those of `data.test_city` when set (else of every test sample), `by_
 Determinism: evaluation is a function of (checkpoint, data, config, seed). Every pass that draws
 Monte-Carlo noise (the test pass, the validation pass of the temperature fit, the prior's pass)
 starts from its own generator state derived from `seed` (torch's global generator, forked, so
-the caller's RNG is untouched). Heads with a seeded, batch-invariant
-``predict(features, ..., seed=...)`` (HetSNGP: common random numbers shared by the batch) are
-called through it with the evaluation seed (``model.eval_passes.seeded_output``); the others
-draw no noise at evaluation (SNGP mean field, softmax). Metrics agree across processes, torch
-thread counts and batch sizes to float32 rounding (tests/model/test_eval_determinism.py).
+the caller's RNG is untouched). Every built-in head has a seeded, batch-invariant
+``predict(features, ..., seed=...)`` and is called through it with the evaluation seed
+(``model.eval_passes.seeded_output``; a head without one gets the plain forward inside the
+seeded generator): HetSNGP's common random numbers, shared by the batch, feed its probabilities
+and decomposition; SNGP's MC draws feed only its aleatoric / mutual information (its
+probabilities are the mean field by default); the softmax head draws nothing. Metrics agree
+across processes, torch thread counts and batch sizes to float32 rounding
+(tests/model/test_eval_determinism.py).
 
 This module runs the evaluation (:func:`evaluate_run`, the figures, latency); the seeded passes
 are ``model.eval_passes``, the per-sample table ``model.per_sample``, the prior's scores
@@ -56,6 +61,7 @@ import torch
 from torch import nn
 
 from model.api import Batch
+from model.calibration import apply_temperature
 from model.calibration_breakdown import calibration_breakdown, motion_state, velocities
 from model.checkpoint import load_trained
 from model.config import Config
@@ -212,7 +218,7 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
             raw_probs = out.probs.float()
             probs = raw_probs
             if raw_suite is not None:
-                probs = torch.softmax(torch.log_softmax(out.logits.float(), -1) / temperature, -1)
+                probs = apply_temperature(torch.log_softmax(out.logits.float(), -1), temperature)
             epi, ale = out.epistemic.float(), out.aleatoric.float()
             ood = (b.city_is_boston != (train_city == "boston")) if train_city else None
             rows = torch.from_numpy(in_subset[pos:pos + len(b)]).to(dev)
@@ -301,8 +307,8 @@ def _figures(cfg: Config, model: nn.Module, prior_model: nn.Module | None, ds, m
     """The BEV figures of the ``n`` samples :func:`model.plots.choose_samples` picks from the
     evaluation's per-sample values (epistemic, ``active/all``, ``viol_mass/all``, the
     prior-to-posterior change); file ``bev_<reason>_<sample_idx>.png``. The chosen rows are
-    predicted again as one batch with the test pass's seed (seeded heads are batch-invariant,
-    the others draw no noise), so the figure shows the evaluation's probabilities."""
+    predicted again as one batch with the test pass's seed (every built-in head's seeded
+    ``predict`` is batch-invariant), so the figure shows the evaluation's probabilities."""
     if n <= 0 or len(ds) == 0:
         return []
     epi = np.asarray(per_sample["epistemic"], dtype=np.float64)
@@ -317,7 +323,7 @@ def _figures(cfg: Config, model: nn.Module, prior_model: nn.Module | None, ds, m
     with seeded(seed + PASS_TEST, device):
         out = seeded_output(model, b, "multiclass", seed + PASS_TEST)
     probs = (out.probs.float() if temperature is None
-             else torch.softmax(torch.log_softmax(out.logits.float(), -1) / temperature, -1)).cpu().numpy()
+             else apply_temperature(torch.log_softmax(out.logits.float(), -1), temperature)).cpu().numpy()
     prior = None
     if prior_model is not None:
         with seeded(seed + PASS_PRIOR, device):

@@ -379,7 +379,7 @@ def write_figures(protocol: Protocol, root: Path, stats: dict[str, dict[str, Any
     import torch
 
     from model.metrics import ECE
-    from model.plots import _save
+    from model.plots import save_figure
 
     written = []
     rows = [r for r in protocol.rows if r.slug in stats]
@@ -405,7 +405,7 @@ def write_figures(protocol: Protocol, root: Path, stats: dict[str, dict[str, Any
         ax0.set_yticklabels([f"{r.group} · {r.label}" if r.group else r.label for r in rows], fontsize=7)
         ax0.legend(fontsize=7, loc="best")
         fig.suptitle(f"{protocol.title}: paired difference vs SNGP_U (95 %)", fontsize=9)
-        written.append(_save(fig, root / "paired_differences.png").name)
+        written.append(save_figure(fig, root / "paired_differences.png").name)
     shown = [r for r in protocol.rows if columns.get(r.slug)]
     if shown:
         ncol = min(4, len(shown))
@@ -428,5 +428,5 @@ def write_figures(protocol: Protocol, root: Path, stats: dict[str, dict[str, Any
             ax.axis("off")
         axes[0, 0].legend(fontsize=6)
         fig.suptitle("accuracy vs confidence of the top-1 anchor (15 bins, pooled over seeds)", fontsize=8)
-        written.append(_save(fig, root / "reliability.png").name)
+        written.append(save_figure(fig, root / "reliability.png").name)
     return written

@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 
 from model.config import MODELS, ConfigError, dump_toml, load_config
-from model.experiment_report import (  # noqa: F401 - DIFF_METRICS, SIZING_METRIC: re-exported
+from model.experiment_report import (  # DIFF_METRICS, SIZING_METRIC: re-exported (__all__)
     DIFF_METRICS,
     SIZING_METRIC,
     format_table,
@@ -61,10 +61,10 @@ from model.experiment_report import (  # noqa: F401 - DIFF_METRICS, SIZING_METRI
     row_metrics,
     write_figures,
 )
-from model.runtime import atomic_write_json, atomic_write_text
+from model.runtime import atomic_write_json, atomic_write_text, tmp_beside
 
-__all__ = ["EXPERIMENTS", "PROTOCOLS", "Row", "Protocol", "format_table", "paired_stats", "row_metrics",
-           "run_all", "run_experiment", "write_index"]
+__all__ = ["DIFF_METRICS", "EXPERIMENTS", "PROTOCOLS", "Row", "Protocol", "SIZING_METRIC", "format_table",
+           "paired_stats", "row_metrics", "run_all", "run_experiment", "write_index"]
 
 TABLE_METRICS = (("minADE_1", "minADE₁"), ("minADE_5", "minADE₅"), ("minFDE_1", "minFDE₁"),
                  ("NLL_raw", "NLL raw"), ("NLL", "NLL (T)"), ("ECE_raw", "ECE raw"), ("ECE", "ECE (T)"),
@@ -211,8 +211,16 @@ def _evaluated(run_dir: Path, eval_seed: int) -> dict[str, Any] | None:
     return metrics if metrics.get("eval_seed") == eval_seed else None
 
 
+COPYING_SUFFIX, REPLACED_SUFFIX = ".copying", ".replaced"
+
+
 def _copy_twin(run_dir: Path, identity: dict[str, Any], out: Path, eval_seed: int, log, name: str) -> bool:
-    """Copy a finished run of the same identity from another experiment under `out`."""
+    """Copy a finished run of the same identity from another experiment under `out`.
+
+    The copy goes to a hidden sibling (``.<name>.<random>.copying``) and is renamed into place only
+    when complete (an unfinished run already there is renamed aside first and removed after), so
+    a copy killed midway never leaves `run_dir` looking finished to :func:`_evaluated`; the next
+    run copies again (and removes such leftovers)."""
     for meta in sorted(out.glob(f"*/runs/*/{run_dir.name}/run.json")):
         twin = meta.parent
         if twin == run_dir or _evaluated(twin, eval_seed) is None:
@@ -222,12 +230,32 @@ def _copy_twin(run_dir: Path, identity: dict[str, Any], out: Path, eval_seed: in
                 continue
         except json.JSONDecodeError:
             continue
-        if run_dir.exists():
-            shutil.rmtree(run_dir)
-        shutil.copytree(twin, run_dir)
+        _remove_copy_leftovers(run_dir)
+        tmp = tmp_beside(run_dir, COPYING_SUFFIX)
+        try:
+            shutil.copytree(twin, tmp)
+            if run_dir.exists():
+                aside = tmp_beside(run_dir, REPLACED_SUFFIX)
+                os.replace(run_dir, aside)
+                os.replace(tmp, run_dir)
+                shutil.rmtree(aside, ignore_errors=True)
+            else:
+                os.replace(tmp, run_dir)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
         log(f"[{name}] {run_dir.relative_to(out)}: the same run as {twin.relative_to(out)}; copied")
         return True
     return False
+
+
+def _remove_copy_leftovers(run_dir: Path) -> None:
+    """The hidden siblings a killed :func:`_copy_twin` of `run_dir` left behind."""
+    if not run_dir.parent.is_dir():
+        return
+    for suffix in (COPYING_SUFFIX, REPLACED_SUFFIX):
+        for left in run_dir.parent.glob(f".{run_dir.name}.*{suffix}"):
+            shutil.rmtree(left, ignore_errors=True)
 
 
 def run_experiment(name: str, artifacts: str, *, out: Path = Path("results"), seeds: Sequence[int] = range(5),

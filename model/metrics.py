@@ -31,6 +31,7 @@ __all__ = [
     "MinFDE",
     "MissRate",
     "NLL",
+    "NLL_EPS",
     "Rank",
     "RuleViolation",
     "UncertaintyStats",

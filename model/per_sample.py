@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from model.metrics import sort_modes
+from model.metrics import NLL_EPS, sort_modes
 from model.runtime import atomic_write
 
 __all__ = ["PER_SAMPLE_DOC", "city_summary", "nll_conf", "per_sample_metrics", "read_per_sample", "write_per_sample"]
@@ -49,7 +49,7 @@ PER_SAMPLE_DOC = {
 def nll_conf(probs: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(NLL = -log max(p_y, 1e-7) in float64, top-1 confidence)`` of float32 ``probs [B, K]``;
     the confidence stays float32, as model.metrics.ECE bins it (in the confidence's own dtype)."""
-    nll = -torch.log(probs.to(torch.float64).gather(1, y[:, None]).squeeze(1).clamp_min(1e-7))
+    nll = -torch.log(probs.to(torch.float64).gather(1, y[:, None]).squeeze(1).clamp_min(NLL_EPS))
     return nll, probs.amax(1)
 
 

@@ -23,7 +23,6 @@ rule, the largest prior-to-posterior change, random ones; deterministic for a se
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,25 +36,25 @@ import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
-from model.runtime import tmp_beside  # noqa: E402
+from model.runtime import atomic_write  # noqa: E402
 
 __all__ = ["REASONS", "Pick", "bev_figure", "choose_samples", "draw_bev", "draw_reliability",
-           "legend_labels", "prior_change", "reliability_diagram", "reliability_title"]
+           "legend_labels", "prior_change", "reliability_diagram", "reliability_title", "save_figure"]
 
 POSTERIOR_COLOR, PRIOR_COLOR, GT_COLOR, VIOLATION_COLOR = "#0b3fd6", "#e66100", "k", "#d0001b"
 FRAME_CMAP = "plasma"
 
 
-def _save(fig, path: Path) -> Path:
+def save_figure(fig, path: Path) -> Path:
+    """Write ``fig`` to ``path`` (format from its suffix, PNG by default; 120 dpi, tight box)
+    through :func:`model.runtime.atomic_write` (temp file, fsync, rename), close it, return
+    ``path``."""
     path = Path(path)
-    tmp = tmp_beside(path, ".png")  # named before it exists, so an interrupt cannot orphan it
+    fmt = path.suffix[1:].lower() or "png"
     try:
-        fig.savefig(tmp, dpi=120, bbox_inches="tight")
-        os.replace(tmp, path)
+        atomic_write(path, lambda f: fig.savefig(f, format=fmt, dpi=120, bbox_inches="tight"))
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 
@@ -114,7 +113,7 @@ def reliability_diagram(reliability: dict[str, np.ndarray], path: Path, title: s
     `reliability` is `model.metrics.ECE.reliability()`: edges [n+1], count, confidence,
     accuracy [n] (NaN for empty bins).
     """
-    return _save(draw_reliability(reliability, title, ece, temperature), path)
+    return save_figure(draw_reliability(reliability, title, ece, temperature), path)
 
 
 # ----------------------------------------------------------------------------- sample choice
@@ -418,7 +417,7 @@ def bev_figure(image: np.ndarray, raster: dict, anchors: np.ndarray, future: np.
             by ``epistemic / max_epistemic``; no frame without either (e.g. a constant epistemic).
         reason: why the sample was chosen (:func:`choose_samples`), shown under the title.
     """
-    return _save(draw_bev(image, raster, anchors, future, posterior_probs, prior_probs=prior_probs,
-                          rule_labels=rule_labels, rule_names=rule_names, epistemic=epistemic,
-                          aleatoric=aleatoric, epistemic_quantile=epistemic_quantile,
-                          max_epistemic=max_epistemic, top=top, title=title, reason=reason), path)
+    return save_figure(draw_bev(image, raster, anchors, future, posterior_probs, prior_probs=prior_probs,
+                                rule_labels=rule_labels, rule_names=rule_names, epistemic=epistemic,
+                                aleatoric=aleatoric, epistemic_quantile=epistemic_quantile,
+                                max_epistemic=max_epistemic, top=top, title=title, reason=reason), path)

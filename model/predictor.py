@@ -16,8 +16,9 @@
 a seed, its probabilities are those the run's metrics were computed from, whatever the batch
 size, thread count or process (tests/model/test_predictor.py). The temperature is the one the
 run's evaluation fitted on its validation role (``eval/metrics.json`` ``posthoc_temperature``),
-fitted anew the same way when the run has not been evaluated, or 1.0 with
-``eval.calibrate = "none"``; ``probs_raw`` is the distribution before it.
+fitted anew the same way when the run has not been evaluated, or None with
+``eval.calibrate = "none"`` (``probs`` are then the raw probabilities); ``probs_raw`` is the
+distribution before it.
 
 Frames: the agent frame is the devkit's (``PredictHelper.get_future_for_agent(in_agent_frame=
 True)``): the agent at the origin heading along +y. A point ``q`` of it is ``R(yaw - pi/2) q + (x,
@@ -124,11 +125,13 @@ class Predictor:
         return int(self.anchors.shape[0])
 
     def dataset(self, role: str = "test", rules: Sequence[str] | None = None):
-        """The run's artifact dataset for ``role`` (``train`` | ``val`` | ``test``) with rule labels
-        (default: every rule of the manifest), so ``predict`` can report the top-k's compliance."""
+        """The run's artifact dataset for ``role`` (``train`` | ``val`` | ``test``) with the rule
+        labels of ``rules`` (None, the default: every rule of the manifest, so ``predict`` can report
+        the top-k's compliance; ``()``: no rules, no labels read)."""
         from model.data import ArtifactDataset
 
-        return ArtifactDataset(self.config.data.artifacts, role, rules=list(rules or self.rule_names) or None,
+        names = self.rule_names if rules is None else list(rules)
+        return ArtifactDataset(self.config.data.artifacts, role, rules=list(names) or None,
                                fraction=1.0, seed=self.config.run.seed)
 
     @torch.inference_mode()
@@ -141,6 +144,7 @@ class Predictor:
             top_k: how many anchors to return (1..K).
             pose: [B, 3] (x, y, yaw) global poses for ``trajectories_global``; None leaves it None.
         """
+        from model.calibration import apply_temperature
         from model.eval_passes import seeded, seeded_output
 
         if not 1 <= top_k <= self.num_anchors:
@@ -151,8 +155,8 @@ class Predictor:
         with seeded(seed, self.device):
             out = seeded_output(self.model, b, "multiclass", seed)
         raw = out.probs.float().cpu()
-        probs = raw if self.temperature is None else torch.softmax(  # as `shift-train evaluate`
-            torch.log_softmax(out.logits.float().cpu(), -1) / self.temperature, -1)
+        probs = raw if self.temperature is None else apply_temperature(  # as `shift-train evaluate`
+            torch.log_softmax(out.logits.float().cpu(), -1), self.temperature)
         top_p, top = torch.topk(probs, top_k, dim=1)  # sorted, most probable first
         compliance = known = None
         if b.rule_labels is not None and b.rule_labels.shape[1] > 0:

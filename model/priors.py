@@ -2,8 +2,8 @@
 
 A :class:`Prior` is what one stage leaves for the next: the GP output weights ``beta~ [K, D]``
 (row c is the paper's ``theta~_gc``), the GP precision ``Sigma~^{-1} [D, D]`` accumulated in the
-stage's last epoch (already including ``gamma * P`` of any earlier prior), the fixed RFF
-``W [D, m]`` and ``b [D]`` (``beta~`` only means something with the same random features),
+stage's selected (best) epoch (already including ``gamma * P`` of any earlier prior), the fixed
+RFF ``W [D, m]`` and ``b [D]`` (``beta~`` only means something with the same random features),
 the feature-extractor state dict ``theta~_NN`` (parameters and BN buffers), the whole head
 state, the model config, the data hashes, and the chain of tasks that produced it.
 
@@ -19,11 +19,11 @@ mismatch and the fix.
     ``         + lambda_NN/(2N) ||theta_NN - theta~_NN||^2``
 
 (``= lambda_GP/(2N) tr(Delta Sigma~^{-1} Delta^T)`` with ``Delta = beta - beta~``), N the
-training-set size: eq. 2 and 4 divided by N, a quadratic (the reference's is quartic, note
-§3.4). Its gradient in beta is ``lambda_GP/N (beta - beta~) Sigma~^{-1}``. No prior on the
-heteroscedastic parameters ``theta_u`` (paper). ``nn_scope="all"`` (default) binds every
-parameter of the feature extractor (the paper's ``theta_NN``), ``"weights"`` only the conv /
-linear kernels (what the reference regularised).
+training-set size: eq. 2 and 4 divided by N, a quadratic (the reference's ``ModeRegularizer``
+squares Delta elementwise first: quartic). Its gradient in beta is ``lambda_GP/N (beta - beta~)
+Sigma~^{-1}``. No prior on the heteroscedastic parameters ``theta_u`` (paper).
+``nn_scope="all"`` (default) binds every parameter of the feature extractor (the paper's
+``theta_NN``), ``"weights"`` only the conv / linear kernels (what the reference regularised).
 
 :func:`init_from_prior` prepares the next stage: copies the RFF (always), sets the posterior
 precision start ``gamma_GP Sigma~^{-1}`` (eq. 3), and by default initialises theta_NN and the
@@ -49,7 +49,7 @@ from torch import nn
 
 from model.runtime import atomic_save, atomic_write_text, first_line
 
-__all__ = ["Prior", "PriorError", "PriorPenalty", "init_from_prior", "config_hash", "PRIOR_FORMAT_VERSION"]
+__all__ = ["Prior", "PriorError", "PriorPenalty", "init_from_prior", "config_sha256", "PRIOR_FORMAT_VERSION"]
 
 PRIOR_FORMAT_VERSION = 1
 HEADER_NAME, TENSORS_NAME = "prior.json", "prior.pt"
@@ -63,8 +63,9 @@ def _canonical(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), default=str)
 
 
-def config_hash(config: Mapping[str, Any]) -> str:
-    """sha256 of the canonical JSON of a config dict."""
+def config_sha256(config: Mapping[str, Any]) -> str:
+    """The full sha256 (64 hex) of the canonical JSON of a config dict: a prior header's
+    ``config_hash`` (not ``model.config.config_hash``, 12 hex for cache keys)."""
     return hashlib.sha256(_canonical(config).encode()).hexdigest()
 
 
@@ -96,7 +97,8 @@ class Prior:
 
     @property
     def config_hash(self) -> str:
-        return config_hash(self.config)
+        """The header's ``config_hash``: :func:`config_sha256` of the model config."""
+        return config_sha256(self.config)
 
     @classmethod
     def from_model(
@@ -108,8 +110,8 @@ class Prior:
         config: Mapping[str, Any] | None = None,
         meta: Mapping[str, Any] | None = None,
     ) -> Prior:
-        """Snapshot an ``AnchorClassifier`` with a GP head after a stage (its current precision,
-        which the trainer accumulated over the stage's last epoch)."""
+        """Snapshot an ``AnchorClassifier`` with a GP head after a stage (its current precision:
+        after ``fit``, the one accumulated over the stage's selected (best) epoch, from best.pt)."""
         gp = _gp(model)
         if gp is None:
             raise PriorError("a prior needs a GP head ('sngp' or 'hetsngp'); this model's head has no GP layer")
@@ -182,7 +184,7 @@ class Prior:
         if digest != header.get("tensors_sha256"):
             raise PriorError(f"{tp} does not match its header (sha256 {digest[:12]} != {str(header.get('tensors_sha256'))[:12]}): "
                              f"the file is corrupt or was replaced; delete {d} and re-run the prior stage")
-        if config_hash(header["config"]) != header.get("config_hash"):
+        if config_sha256(header["config"]) != header.get("config_hash"):
             raise PriorError(f"{hp}: config hash does not match its config (edited by hand?); delete {d} and re-run "
                              "the prior stage")
         if expected_config_hash is not None and header["config_hash"] != expected_config_hash:

@@ -47,6 +47,7 @@ __all__ = [
     "resolve_device",
     "restore_rng",
     "seed_everything",
+    "tmp_beside",
     "write_error",
 ]
 
@@ -187,7 +188,8 @@ def _torch_write_failure(e: BaseException) -> bool:
 def write_error(path: Path, e: BaseException) -> WriteError:
     return WriteError(
         f"could not write {path} ({_reason(path, e)}): free some space or fix the permissions, or choose "
-        f"another --out; the file it replaces (if any) is intact, so re-run the same command with --resume")
+        f"another --out; the file it replaces (if any) is intact, so re-run the same command (training commands "
+        f"continue with --resume)")
 
 
 def tmp_beside(path: Path, suffix: str = ".tmp") -> Path:

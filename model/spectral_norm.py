@@ -1,6 +1,7 @@
 """Soft spectral bound ``W <- W * min(1, c / sigma_hat)`` on every conv and linear layer.
 
-This is the edward2 semantics that the SHIFT reference actually runs (note §2.1), written as a
+This is the edward2 semantics that the SHIFT reference code actually runs (``kumarmanas/SHIFT``;
+the paper, Sec. III-B, says only that the extractor is spectral-normalised), written as a
 projection rather than as ``torch.nn.utils.spectral_norm`` (which always divides by sigma and
 differentiates through it):
 
@@ -33,7 +34,7 @@ Which norm for a convolution (``conv_norm``):
 
 BatchNorm (``batchnorm``), a deliberate choice:
     ``"plain"`` (default): BatchNorm is left unconstrained. This is what the reference ran
-    (its "spectral-normalised BN" never executes: Keras picks the fused kernel, note §2.1),
+    (its "spectral-normalised BN" never executes: Keras picks the fused kernel for 4-D inputs),
     so the paper's numbers come from plain BN.
     ``"clamp"``: BN layers become :class:`LipschitzBatchNorm2d`, whose inference-time map
     ``x -> gamma (x - mu)/sqrt(var+eps) + beta`` has Lipschitz constant

@@ -35,6 +35,7 @@ import numpy as np
 
 __all__ = [
     "Interval",
+    "REPS",
     "STATISTICS",
     "bootstrap_counts",
     "detectable_difference",

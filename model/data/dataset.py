@@ -61,6 +61,7 @@ from model.data.schema import (
     SAMPLES_NAME,
     STATE_COLUMNS,
     UNIFIED,
+    anchors_sha256,
 )
 from model.data.validate import validate_artifacts
 
@@ -271,8 +272,7 @@ class ArtifactDataset(Dataset):
         want = self.manifest.get("anchors", {}).get("sha256")
         if want:
             # the pipeline hashes the float32 C-order array bytes; the file bytes are accepted too
-            have = {hashlib.sha256(np.ascontiguousarray(arr, dtype=np.float32).tobytes()).hexdigest(),
-                    hashlib.sha256(path.read_bytes()).hexdigest()}
+            have = {anchors_sha256(arr), hashlib.sha256(path.read_bytes()).hexdigest()}
             if want not in have:
                 raise ArtifactError(f"{path} does not match the sha256 in {MANIFEST_NAME}: the anchors were "
                                     f"replaced after the build; {_FIX}")
@@ -413,7 +413,7 @@ class ArtifactDataset(Dataset):
     @property
     def data_hash(self) -> str:
         """sha256 over what selects these samples and labels (dataset id, role, rules, filters,
-        the selected sample indices); priors record it."""
+        the selected sample indices)."""
         h = hashlib.sha256()
         h.update(json.dumps({"dataset_id": self.manifest.get("dataset_id"), "role": self.role, "rules": self.rule_names,
                              "city": self.city, "fraction": self.fraction, "seed": self.seed}, sort_keys=True).encode())

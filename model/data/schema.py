@@ -7,6 +7,10 @@ names here.
 
 from __future__ import annotations
 
+import hashlib
+from typing import Any
+
+import numpy as np
 import pyarrow as pa
 
 ARTIFACT_SCHEMA_VERSION = 1
@@ -28,6 +32,14 @@ LABEL_PARTITIONS: tuple[str, ...] = ("split", "rule")
 STATE_COLUMNS: tuple[str, ...] = ("velocity", "acceleration", "yaw_rate")
 ROLES: tuple[str, ...] = ("train", "val", "test")
 FUTURE_STEPS = 12
+
+
+def anchors_sha256(anchors: Any) -> str:
+    """sha256 of the anchors (a numpy array or a torch tensor) as contiguous float32 bytes: the
+    pipeline's digest (manifest.json ``anchors.sha256``, anchors.json ``sha256``)."""
+    a = anchors.detach().cpu().numpy() if hasattr(anchors, "detach") else np.asarray(anchors)
+    return hashlib.sha256(np.ascontiguousarray(a, dtype=np.float32).tobytes()).hexdigest()
+
 
 #: The rule sets of a build are its manifest's ``rule_sets`` (``{set: [rule ids]}``, written by
 #: ``pipeline.rulekit.rule_sets``, the one definition); this package never hard-codes which rule is

@@ -48,7 +48,7 @@ Task = Literal["multiclass", "multilabel"]
 TASKS: tuple[str, ...] = ("multiclass", "multilabel")
 
 __all__ = ["Head", "GPHead", "GP_KEYS", "Task", "TASKS", "HEADS", "register_head", "unregister_head", "build_head",
-           "declared_keys", "check_task", "entropy", "binary_entropy"]
+           "declared_keys", "check_task", "entropy", "binary_entropy", "map_probs"]
 
 
 def check_task(task: str) -> None:

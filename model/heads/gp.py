@@ -42,7 +42,8 @@ Laplace precision (eq. 1; eq. 3 with an informative prior):
     there is no "top" class, and the K Bernoulli curvatures ``q_c (1 - q_c)`` are averaged.
     ``p`` is the MAP prediction ``softmax(mu)`` (``sigmoid(mu)`` for multilabel), as in eq. 1.
     The sum runs over one epoch: :meth:`reset_precision` at the start of every epoch (the
-    reference never resets), so the last epoch gives the one-pass posterior precision.
+    reference never resets), so each epoch gives a one-pass posterior precision; training keeps
+    the selected (best) epoch's (``best.pt`` holds it as a buffer, and ``fit`` reloads it).
 
 Covariance: ``Sigma = P^{-1}`` by Cholesky, computed once and cached until the next update or
 reset; the epistemic variance of a test input is ``sigma^2(x) = phi(x)^T Sigma phi(x)`` (the

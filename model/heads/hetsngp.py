@@ -4,7 +4,7 @@ Shapes: B batch, m = ``in_dim``, K anchors, R = ``num_factors``, S Monte-Carlo s
 
 Latent utilities (paper: ``u_i ~ N(g_i, Sigma(h))`` with a low-rank-plus-diagonal ``Sigma``):
     location   ``mu(h) = beta phi(h)``                  the SNGP logits (``gp.py``), [B, K]
-    loadings   ``V(h) = reshape(A h + a, K x R)``       [B, K, R]  (R default 10, never K)
+    loadings   ``V(h) = reshape(A h + a, K x R)``       [B, K, R]  (R = model.num_factors, 15; never K)
     diagonal   ``d(h) = softplus(C h + c) + 1e-3``      [B, K]
     train:     ``u_s = mu + V eps_R,s + d * eps_K,s``, ``eps ~ N(0, I)`` drawn afresh from the
                global torch RNG at every training forward (the reference freezes them);
@@ -41,8 +41,9 @@ estimator for the probabilities (the decomposition then by the explicit nested g
 
 The precision update uses the MAP probabilities ``softmax(mu)`` / ``sigmoid(mu)`` (eq. 1).
 No prior is placed on the het parameters ``theta_u = (A, a, C, c)`` (paper Sec. III-C).
-Parameter count at the paper preset (m = 4096, K = 415, R = 10): 19.14 M in total for the
-head (the reference's R = K has 705 M in ``A`` alone).
+Parameter count at the paper preset (m = 4096, D = 1024, K = 415, R = 15): 27.64 M trainable
+parameters in the head (27,637,232: ``A, a`` 25.50 M, ``C, c`` 1.70 M, GP layer 0.43 M), plus
+6.29 M in buffers (RFF, precision); the reference's R = K has 705 M in ``A`` alone.
 """
 
 from __future__ import annotations
@@ -86,12 +87,15 @@ ML_GP_NODES, ML_HET_NODES = 32, 64
 @register_head("hetsngp", models={"shift": {"uses_prior": True, "label": "SHIFT"},
                                   "shift-norules": {"uses_prior": False, "label": "SHIFT (without traffic rules)"}})
 class HetSNGPHead(GPHead):
-    """Args: ``num_factors`` R (10), ``temperature`` tau (1.0; the paper uses 1.25 in stage 2),
-    ``train_mc_samples`` (100), ``test_mc_samples`` (1000), ``sngp_var_weight`` (0.1),
-    ``het_var_weight`` (0.2), ``min_scale`` (1e-3), ``eval_seed`` (0: the seed of the
-    evaluation-mode forward), ``gp_samples`` (S_f = 64 GP draws of the decomposition); the rest go
-    to :class:`RandomFeatureGP`. ``model.*`` keys: the GP layer's and those below; a prior
-    initialises the GP part (``prior_modules``), the noise layers only with ``include_het``."""
+    """Args (constructor defaults): ``num_factors`` R (10), ``temperature`` tau (1.0; set per
+    stage from ``stage*.temperature``, the paper uses 1.25 in stage 2), ``train_mc_samples`` (100),
+    ``test_mc_samples`` (1000), ``sngp_var_weight`` (0.1), ``het_var_weight`` (0.2),
+    ``min_scale`` (1e-3), ``eval_seed`` (0: the seed of the evaluation-mode forward),
+    ``gp_samples`` (S_f = 64 GP draws of the decomposition); the rest go to
+    :class:`RandomFeatureGP`. ``model.*`` keys: the GP layer's and those below, whose defaults
+    (where a preset sets none) differ: ``num_factors`` 15, ``train_mc_samples`` 800,
+    ``test_mc_samples`` 1000, ``w_sngp`` 0.1, ``w_het`` 0.2. A prior initialises the GP part
+    (``prior_modules``), the noise layers only with ``include_het``."""
 
     config_keys = {
         **GP_KEYS,

@@ -64,7 +64,7 @@ __all__ = [
     "Prediction", "McNoise", "mc_noise", "Estimator", "ESTIMATORS", "quantile_nodes",
     "softmax_entropy", "bernoulli_entropy", "het_softmax_fast", "het_softmax_plain",
     "het_sigmoid_fast", "het_sigmoid_plain", "DEFAULT_GP_SAMPLES", "grid_gp_noise", "grid_size", "gp_softmax_mc",
-    "gp_sigmoid_quadrature",
+    "gp_sigmoid_quadrature", "block_rows",
 ]
 
 Estimator = Literal["fast", "plain"]
@@ -182,9 +182,10 @@ def _remember(key: tuple, value: McNoise) -> None:
 def grid_gp_noise(noise: McNoise, gp_samples: int) -> torch.Tensor:
     """The S_f standardised GP draws ``[S_f, K]`` of the decomposition grid: antithetic pairs
     ``(+xi_i, -xi_i)``, ``i < S_f / 2``, from the first rows of ``noise.gp`` (S_f is rounded up to
-    an even number, at most S). The pairs cancel the first-order term of the GP spread, so the
-    grid's ``total``, ``aleatoric`` and mutual information carry far less MC error (and the
-    mutual information far less of its O(1/S_f) downward bias) than S_f independent draws."""
+    an even number, at least 2 and at most 2 S, :func:`grid_size`: at most S rows are used). The
+    pairs cancel the first-order term of the GP spread, so the grid's ``total``, ``aleatoric``
+    and mutual information carry far less MC error (and the mutual information far less of its
+    O(1/S_f) downward bias) than S_f independent draws."""
     xi = noise.gp[:grid_size(noise.gp.shape[0], gp_samples) // 2]
     return torch.cat([xi, -xi])
 
@@ -221,7 +222,7 @@ def bernoulli_entropy(q: torch.Tensor) -> torch.Tensor:
     return -(torch.special.xlogy(q, q) + torch.special.xlogy(r, r))
 
 
-def _block_rows(s: int, k: int) -> int:
+def block_rows(s: int, k: int) -> int:
     """Het draws per block: a function of (S, K) only, so a sample's arithmetic does not
     depend on the batch."""
     return max(16, min(s, BLOCK_ELEMENTS // max(k, 1)))
@@ -262,7 +263,7 @@ def het_softmax_fast(mu: torch.Tensor, gp_scale: torch.Tensor, v: torch.Tensor |
       (``[S_f,K] x [K,S]``, ``[S_f,S] x [S,K]``) per sample, and S_f + 2S rows of exponentials
       instead of S_f * S.
 
-    The het draws are processed in blocks of :func:`_block_rows` (a function of S and K only), so
+    The het draws are processed in blocks of :func:`block_rows` (a function of S and K only), so
     the work tensors stay in the L2 cache and a sample's arithmetic does not depend on the batch.
     Returns ``(probs [B,K], log_probs [B,K], total [B], aleatoric [B])`` in the dtype of ``mu``.
     Samples whose grid normaliser ``Z`` underflows (the GP and het factors' peaks more than ~46
@@ -271,7 +272,7 @@ def het_softmax_fast(mu: torch.Tensor, gp_scale: torch.Tensor, v: torch.Tensor |
     b_all, k = mu.shape
     s = noise.gp.shape[0]
     tiny = 1e-20 if mu.dtype != torch.float64 else 1e-280
-    sb = _block_rows(s, k)
+    sb = block_rows(s, k)
     xg = grid_gp_noise(noise, gp_samples)
     sf = xg.shape[0]
     probs, totals, ales = [], [], []
@@ -443,7 +444,7 @@ def gp_softmax_mc(mu: torch.Tensor, gp_scale: torch.Tensor, noise: McNoise):
     aleatoric = (1/S) sum_s H[softmax(f_s)] [B])``, in blocks of draws."""
     b_all, k = mu.shape
     s = noise.gp.shape[0]
-    sb = _block_rows(s, k)
+    sb = block_rows(s, k)
     probs, totals, ales = [], [], []
     for sl in _batch_chunks(b_all, sb * k):
         m, g = mu[sl], gp_scale[sl]

@@ -18,5 +18,6 @@ The modules, in the order a run uses them:
   resume, DDP, progress, TensorBoard curves; ``model.checkpoint`` reads checkpoints back;
 - :mod:`~model.training.stage1`, :mod:`~model.training.stage2`, :mod:`~model.training.full`.
 
-``model.train`` re-exports the public names of these modules (the older import path).
+``model.train`` (the older import path) re-exports the names it had before the split (its
+``__all__``), not every public name of these modules.
 """

@@ -17,6 +17,7 @@ from typing import Any
 
 from model.config import MAX_SEED, Config, ConfigError, model_keys
 from model.curves import check_available as check_curves_available
+from model.data.schema import ROLES
 from model.runtime import os_reason
 from model.training.errors import TrainingError
 
@@ -29,8 +30,8 @@ def _bad(key: str, want: str, value: Any) -> ConfigError:
 
 #: The largest value of any other integer setting (torch takes them as C ints).
 MAX_INT = 2**31 - 1
-#: Where a registry or a fixed vocabulary names the valid values (checked beside the ranges).
-_ROLES = ("train", "val", "test")
+#: Where a registry or a fixed vocabulary names the valid values (checked beside the ranges):
+#: the roles are the artifact contract's (``model.data.schema.ROLES``).
 
 #: (section, key) -> (test, what it must be) of the run, data and eval sections (the model keys
 #: declare their own). Integers are checked as ints, floats must be finite.
@@ -98,8 +99,8 @@ def check_ranges(cfg: Config) -> Config:
 
     if cfg.model.backbone not in list_backbones():
         raise _bad("model.backbone", f"one of {', '.join(list_backbones())}", cfg.model.backbone)
-    if cfg.eval.role not in _ROLES:
-        raise _bad("eval.role", f"one of {', '.join(_ROLES)}", cfg.eval.role)
+    if cfg.eval.role not in ROLES:
+        raise _bad("eval.role", f"one of {', '.join(ROLES)}", cfg.eval.role)
     for frac, lr in cfg.stage2.lr_by_fraction.items():
         try:
             ok = 0.0 < float(frac) <= 1.0

@@ -14,7 +14,8 @@ optimizer state and the spectral-norm power-iteration vectors (non-persistent bu
 ``model.spectral_norm``, saved as ``sn``) are restored.
 
 GP heads: the precision starts afresh every epoch (``reset_precision``) and accumulates over
-the epoch, so the last epoch's precision is the posterior. DDP: DDP averages the gradients, the
+the epoch; it is a persistent buffer, so ``best.pt`` holds the selected (best) epoch's, and that
+precision (reloaded at the end) is the posterior. DDP: DDP averages the gradients, the
 GP precision increments of the epoch are summed over the ranks with ``all_reduce`` (so the
 posterior precision holds every training sample once), and rank 0 validates, checkpoints and
 decides early stopping (broadcast to all ranks). Tested on CPU with gloo and two processes
@@ -156,7 +157,7 @@ def fit(ctx: Context, model: nn.Module, task: StageTask, stage: StageConfig, bat
             sampler.set_epoch(epoch)
             ddp_model.train()
             p_start = None
-            if gp is not None:  # fresh precision each epoch (the last epoch's is the posterior)
+            if gp is not None:  # fresh precision each epoch (the selected epoch's is the posterior)
                 gp.reset_precision()
                 p_start = gp.precision.detach().clone()
             loss_sum, data_sum, n_seen, n_labelled = 0.0, 0.0, 0, 0

@@ -1,4 +1,4 @@
-"""Stage 1 (rule prior, paper Sec. III-C): the network learns which anchors comply with the
+"""Stage 1 (rule prior, paper Sec. III-D): the network learns which anchors comply with the
 traffic rules, a multi-label task with independent sigmoid BCE per anchor
 (``model.losses.rule_bce``; masked labels: ``model.training.tasks.StageTask``).
 

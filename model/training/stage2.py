@@ -1,9 +1,10 @@
-"""Stage 2 (posterior, paper Sec. III-D): anchor NLL on the ground-truth anchor + the prior
-penalty (λ_GP/N)·½·tr(Δβᵀ Σ̃⁻¹ Δβ) + (λ_NN/N)·½·‖θ_NN − θ̃_NN‖² (Eq. 3/5, quadratic, not the
-reference's quartic form; ``model.priors.PriorPenalty``). The GP precision starts each epoch at
-γ_GP Σ̃⁻¹ (Eq. 4) and accumulates Σ p(1−p) φφᵀ during the epoch, so the final epoch's precision
-is the posterior. The network is initialised from the prior by default
-(``stage2.init_from_prior``; the reference starts from random weights, ``--from-scratch``).
+"""Stage 2 (posterior, paper Sec. III-C): anchor NLL on the ground-truth anchor + the prior
+penalty (λ_GP/N)·½·tr(Δβ Σ̃⁻¹ Δβᵀ) + (λ_NN/N)·½·‖θ_NN − θ̃_NN‖² (β, Δβ [K, D]; Eq. 2/4,
+quadratic, not the reference's quartic form; ``model.priors.PriorPenalty``). The GP precision
+starts each epoch at γ_GP Σ̃⁻¹ (Eq. 3) and accumulates Σ p(1−p) φφᵀ during the epoch; the
+selected (best) epoch's precision, restored from best.pt, is the posterior. The network is
+initialised from the prior by default (``stage2.init_from_prior``; the reference starts from
+random weights, ``--from-scratch``).
 Models without a prior train the same task without the penalty. Trains in OUT/stage2/
 (``model.training.loop.fit``); OUT/run.json records the run identity.
 """
@@ -40,8 +41,8 @@ def run_stage2(cfg: Config, out_dir: Path, prior_path: Path | None = None, *,
     if resume:  # before run.json is rewritten: a finished run of another config is not "done"
         check_resumable(out_dir, run_identity(cfg, manifest))
     if cfg.model.uses_prior and prior_path is None:
-        raise TrainingError(f"model {cfg.model.name} needs a stage-1 prior: pass --prior PRIOR.pt "
-                            "or use `shift-train run`")
+        raise TrainingError(f"model {cfg.model.name} needs a stage-1 prior: pass --prior with the prior directory "
+                            "of `shift-train stage1` (its OUT/prior) or use `shift-train run`")
     train_ds = make_dataset(cfg, "train", city=cfg.data.train_city)
     val_ds = make_dataset(cfg, "val", city=cfg.data.train_city)
     anchors = train_ds.anchors

@@ -40,7 +40,9 @@ class StageTask:
 
     def target(self, batch: Batch) -> torch.Tensor:
         if self.kind == "multilabel":
-            return batch.rule_labels.all(1).float()  # [B, K] AND over the task's rules
+            from model.losses import unify_rule_labels
+
+            return unify_rule_labels(batch.rule_labels).float()  # [B, K] AND over the task's rules
         return batch.gt_class
 
     def labelled(self, batch: Batch) -> torch.Tensor:

@@ -108,3 +108,54 @@ def test_a_cached_prior_without_identity_is_retrained_even_with_fresh(tiny_artif
     run_experiment("full", str(tiny_artifacts), log=logs.append, resume=False, **kw)
     assert any(f"prior {prior_dir.name}" in line and "records no identity" in line for line in logs)
     assert "identity" in json.loads((prior_dir / "run.json").read_text())
+
+
+def _fake_finished_run(run_dir, identity, eval_seed=0):
+    """The files of a finished, evaluated run (what ``_copy_twin`` and ``_evaluated`` look at)."""
+    for rel, text in (("run.json", json.dumps({"identity": identity})), ("config.json", "{}"),
+                      ("stage2/best.pt", "weights"), ("stage2/done.json", "{}"),
+                      ("eval/metrics.json", json.dumps({"eval_seed": eval_seed, "minADE_1": 1.0})),
+                      ("eval/per_sample.parquet", "rows")):
+        (run_dir / rel).parent.mkdir(parents=True, exist_ok=True)
+        (run_dir / rel).write_text(text)
+
+
+def _tree(root):
+    return {str(p.relative_to(root)): p.read_text() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("unfinished_before", [False, True])
+def test_a_twin_copy_killed_midway_is_not_a_finished_run(tmp_path, monkeypatch, unfinished_before):
+    """A copy of a twin run that dies after its eval/ files are written (simulated: copytree copies
+    eval/ and raises) leaves no run that looks finished; the next run copies it completely and
+    removes the leftovers."""
+    import shutil
+
+    import model.experiments as ex
+
+    identity = {"config": "same"}
+    twin = tmp_path / "full" / "runs" / "sngp-u" / "seed0"
+    _fake_finished_run(twin, identity)
+    run_dir = tmp_path / "ablation" / "runs" / "sngp-u" / "seed0"
+    if unfinished_before:  # an interrupted run of its own (no eval/): replaced by the copy
+        (run_dir / "stage2").mkdir(parents=True)
+        (run_dir / "run.json").write_text(json.dumps({"identity": identity}))
+    real_copytree = shutil.copytree
+
+    def dies_midway(src, dst, *a, **k):
+        real_copytree(src / "eval", dst / "eval")  # the evaluation files made it, the rest did not
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(shutil, "copytree", dies_midway)
+    with pytest.raises(OSError):
+        ex._copy_twin(run_dir, identity, tmp_path, 0, lambda s: None, "ablation")
+    assert ex._evaluated(run_dir, 0) is None  # not taken as finished
+    assert run_dir.exists() == unfinished_before  # an earlier run dir is untouched until the copy is complete
+    # a kill (no clean-up at all) leaves a hidden temp copy: the next copy removes it
+    (run_dir.parent / f".{run_dir.name}.0123456789ab.copying" / "eval").mkdir(parents=True)
+    monkeypatch.setattr(shutil, "copytree", real_copytree)
+    logs = []
+    assert ex._copy_twin(run_dir, identity, tmp_path, 0, logs.append, "ablation")
+    assert ex._evaluated(run_dir, 0) is not None and "copied" in logs[0]
+    assert _tree(run_dir) == _tree(twin)
+    assert sorted(p.name for p in run_dir.parent.iterdir()) == ["seed0"]  # no temp or aside copy left

@@ -144,6 +144,23 @@ def test_other_anchors_are_refused_in_one_line(run, tmp_path):
         load_predictor(out, artifacts=other)
 
 
+def test_dataset_rules_none_is_every_rule_and_empty_is_none(run):
+    """``rules=None`` (the default) loads every rule of the run's artifacts, ``()`` none (what
+    ``export`` asks for), a list just those; the samples and their predictions are the same."""
+    out, _, _ = run
+    p = load_predictor(out)
+    assert len(p.rule_names) > 1
+    every, none, one = p.dataset("test"), p.dataset("test", rules=()), p.dataset("test", rules=[p.rule_names[0]])
+    assert list(every.rule_names) == list(p.rule_names) and list(one.rule_names) == [p.rule_names[0]]
+    assert list(none.rule_names) == []
+    rows = np.arange(len(every))
+    assert np.array_equal(every.sample_idx, none.sample_idx)
+    with_rules, without = p.predict_dataset(every, rows, seed=0), p.predict_dataset(none, rows, seed=0)
+    assert without.top_k_compliance is None and without.rule_names == ()
+    assert with_rules.top_k_compliance is not None
+    assert torch.equal(with_rules.probs, without.probs) and torch.equal(with_rules.top_k, without.top_k)
+
+
 def test_bad_arguments(run):
     out, _, _ = run
     p = load_predictor(out, temperature=2.0)
