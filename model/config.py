@@ -326,6 +326,7 @@ class Config:
 
 _SECTIONS = ("run", "data", "model", "stage1", "stage2", "eval")
 
+
 def available_presets() -> list[str]:
     root = resources.files("model") / "presets"
     return sorted(p.name[:-5] for p in root.iterdir() if p.name.endswith(".toml"))
@@ -480,4 +481,3 @@ def dump_toml(cfg: Config) -> str:
         lines += [f"{k} = {fmt(v)}" for k, v in table.items()]
         lines.append("")
     return "\n".join(lines)
-

@@ -87,7 +87,6 @@ def seeded_output(model: nn.Module, batch: Batch, task: str, seed: int) -> Model
     return pred.to_model_output() if hasattr(pred, "to_model_output") else pred
 
 
-
 def run_prior_path(run_dir: Path) -> Path | None:
     meta = json.loads((run_dir / "run.json").read_text()) if (run_dir / "run.json").exists() else {}
     prior_path = meta.get("prior")

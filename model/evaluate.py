@@ -135,7 +135,6 @@ def measure_run_latency(run_dir: Path, device: str | None = None) -> dict[str, f
     return measure_latency(model, batch, dev)
 
 
-
 # ----------------------------------------------------------------------------- evaluation
 
 def _scenes(root: Path, sample_idx: np.ndarray) -> np.ndarray:
@@ -296,7 +295,6 @@ def evaluate_run(run_dir: Path, *, role: str | None = None, n_qualitative: int |
     metrics["role"] = role
     atomic_write_json(out_dir / "metrics.json", metrics)
     return metrics
-
 
 
 @torch.no_grad()

@@ -110,7 +110,6 @@ class Predictor:
         meta: the checkpoint's own description (model/checkpoint.py), None for an older one.
     """
 
-
     def __init__(self, model: nn.Module, config: Config, anchors: torch.Tensor, rule_names: Sequence[str],
                  temperature: float | None, temperature_source: str, device: torch.device, run_dir: Path,
                  manifest: dict | None = None, meta: dict | None = None):

@@ -28,6 +28,7 @@ from model.training.context import Context, eval_loader, open_artifacts
 
 __all__ = ["prior_quality", "prior_scores"]
 
+
 def _row_auroc(q: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Per-row AUROC of scores q [N, K] for binary labels y [N, K] (average ranks for ties);
     NaN for rows with one class only."""

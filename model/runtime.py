@@ -19,7 +19,7 @@ import random
 import secrets
 import shutil
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 from importlib import metadata
 from pathlib import Path
@@ -214,7 +214,7 @@ def _fsync_dir(directory: Path) -> None:
 
 
 @contextlib.contextmanager
-def sigint_deferred() -> Iterator[None]:
+def sigint_deferred() -> Generator[None]:
     """Hold a Ctrl-C (SIGINT) off until the block ends, then deliver it as usual.
 
     A KeyboardInterrupt raised inside ``torch.save``'s writer callback can abort the whole process

@@ -21,7 +21,7 @@ import json
 import os
 import re
 import uuid
-from collections.abc import Iterator
+from collections.abc import Generator
 from pathlib import Path
 
 _ERRNO_IN_TEXT = re.compile(r"\[errno (\d+)\]", re.IGNORECASE)  # pyarrow: "Detail: [errno 28] ..."
@@ -48,7 +48,7 @@ def _naming(exc: OSError, path: Path) -> OSError:
 
 
 @contextlib.contextmanager
-def atomic_target(path: Path) -> Iterator[Path]:
+def atomic_target(path: Path) -> Generator[Path]:
     """Yield a temp sibling of ``path`` to write (and close); when the block ends it is fsynced
     and renamed onto ``path``; it is removed when the block raises. An OS error is re-raised
     naming ``path``."""

@@ -15,7 +15,7 @@ from __future__ import annotations
 import contextlib
 import signal
 import sys
-from collections.abc import Iterator
+from collections.abc import Generator
 
 STOPPED_EARLY = "interrupted: stopped before anything was written; re-run the same command"
 
@@ -63,7 +63,7 @@ def restore() -> None:
 
 
 @contextlib.contextmanager
-def held() -> Iterator[None]:
+def held() -> Generator[None]:
     """SIGINT held for the block, then handed to the handler that was in place (Python's raises
     KeyboardInterrupt as if the Ctrl-C came just now; an outer hold records it again)."""
     pushed = hold()

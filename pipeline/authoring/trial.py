@@ -43,6 +43,8 @@ _CONTEXT_CACHE: dict[tuple, tuple[list, list]] = {}
 
 class TrialWorldError(RuntimeError):
     """The trial world cannot be loaded (message names the dataroot and the fix)."""
+
+
 #: Candidate samples per scene (evenly spaced in time) from which the most eventful are tried.
 POOL_PER_SCENE = 12
 EVENT_RADIUS_M = 40.0

@@ -303,8 +303,7 @@ def review(
             console.print(f"rejected {candidate_id}")
             return
         if recheck_:
-            c = recheck(store, ws, store.load(candidate_id), by=who, dataroot=
-                        ws.dataroot(dataroot) if dataroot else None, version=version)
+            c = recheck(store, ws, store.load(candidate_id), by=who, dataroot=ws.dataroot(dataroot) if dataroot else None, version=version)
             show(console, store, c)
             if c.status != "pending":
                 raise typer.Exit(EXIT_CHECKS_FAILED)

@@ -522,4 +522,3 @@ class RuleExecutor:
                 else:
                     del todo[rid]
         return {rid: wire.BatchResult(masks[rid], ok[rid], errors[rid]) for rid in self.procs}
-

@@ -128,8 +128,6 @@ def dataset_id(identity: dict, anchors_sha: str, rules: list[tuple[str, str]], r
     return "ds-" + canonical_hash(payload)[:12]
 
 
-
-
 def library_versions() -> dict:
     out = {"python": platform.python_version()}
     for dist in ("numpy", "shapely", "nuscenes-devkit", "pyarrow", "dask", "distributed", "duckdb"):

@@ -275,8 +275,6 @@ def dumps_toml(meta: Mapping) -> str:
     return "\n".join(lines) + "\n"
 
 
-
-
 def write_rule(rules_dir: Path, rule_id: str, code: str | bytes, meta: Mapping, *,
                signer=None) -> Path:
     """Approve a rule: write ``<rule_id>.py`` (exactly ``code``'s bytes) and a signed

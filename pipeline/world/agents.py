@@ -30,7 +30,6 @@ VEHICLE_TYPES = (
 
 
 @dataclass
-
 @dataclass
 class JEvent:
     conn: Lane
@@ -109,7 +108,6 @@ class Pedestrian:
     signal: tuple[Junction, int] | None = None
     alive: bool = True
     standing: bool = False
-
 
 
 # ---- vehicle route ---------------------------------------------------------------------------

@@ -99,6 +99,7 @@ class Expansion:
         ]
         self.polygons.append({"token": t, "exterior_node_tokens": ext, "holes": holes})
         return t
+
     def to_json(self) -> dict:
         wm = self.wm
         out: dict = {"version": "1.3", "canvas_edge": [400.0, 400.0]}
@@ -376,4 +377,3 @@ class Expansion:
                 {"node_token": self.node(x, y), "segment_type": "NIL"} for x, y in right
             ],
         }
-

@@ -276,7 +276,6 @@ class MapBuilder:
         return routes
 
 
-
 __all__ = [
     "MapBuilder",
     "WorldMap",

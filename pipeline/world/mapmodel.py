@@ -215,4 +215,3 @@ def interval(line: LineString, poly: Polygon) -> tuple[float, float] | None:
     coords = shapely.get_coordinates(inter)
     s = line.project(shapely.points(coords))
     return float(np.min(s)), float(np.max(s))
-

@@ -56,6 +56,7 @@ from pipeline.world.mapbuild import Lane, WorldMap
 
 VIOLATION_KINDS = ("red_light", "amber_late", "rolling_stop", "no_yield", "ped_not_yielded")
 
+
 @dataclass
 class SimConfig:
     seed: int = 0
