@@ -2,10 +2,6 @@
 (two-stage training; the package docstring describes the whole), ``model.builders`` and
 ``model.checkpoint``. New code imports from those modules; everything listed in ``__all__``
 is re-exported from them unchanged.
-
-``Task`` is the older name of :class:`model.training.tasks.StageTask` (not
-``model.heads.Task``, the head's output kind); ``model_cfg_mismatch`` that of
-:func:`model.builders.prior_mismatch`.
 """
 
 from __future__ import annotations
@@ -44,16 +40,12 @@ from model.training.stage1 import run_stage1, stage1_plan, stage1_tasks
 from model.training.stage2 import run_stage2
 from model.training.tasks import POSTERIOR_TASK, StageTask, evaluate_task
 
-Task = StageTask
-model_cfg_mismatch = prior_mismatch
-
 __all__ = [
     "POSTERIOR_TASK",
     "Context",
     "FitResult",
     "StageTask",
     "StopTraining",
-    "Task",
     "TrainingError",
     "TrainingInterrupted",
     "build_model",
@@ -73,7 +65,6 @@ __all__ = [
     "load_trained",
     "load_weights",
     "make_dataset",
-    "model_cfg_mismatch",
     "open_artifacts",
     "prior_mismatch",
     "run_full",

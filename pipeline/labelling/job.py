@@ -144,7 +144,7 @@ def _build_locked(cfg: BuildConfig, validated: ValidatedInputs, raster: RasterCo
     identity = dataroot_identity(dataroot, cfg.version)
     pkl_sha = None
     if cfg.anchors_pkl:
-        from pipeline.labelling.manifest import file_sha256
+        from pipeline.hashing import file_sha256
 
         if not Path(cfg.anchors_pkl).is_file():
             raise BuildError(f"--anchors-pkl {cfg.anchors_pkl} does not exist")

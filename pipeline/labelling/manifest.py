@@ -13,7 +13,7 @@ from importlib import metadata
 from pathlib import Path
 
 from pipeline.atomic import atomic_target, atomic_write_bytes, atomic_write_json, tmp_path_for  # noqa: F401 (re-exported)
-from pipeline.hashing import file_sha256  # noqa: F401 (re-exported: job.py, tests)
+from pipeline.hashing import file_sha256
 from pipeline.labelling.schema import ARTIFACT_SCHEMA_VERSION
 
 

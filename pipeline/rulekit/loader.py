@@ -46,7 +46,6 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.atomic import atomic_write_bytes
-from pipeline.hashing import file_sha256
 from pipeline.rulekit.api import RuleContext
 from pipeline.rulekit.rule_sets import UnknownRuleSet, check_rule_set
 
@@ -95,10 +94,6 @@ class LoadedRule:
         from pipeline.confine import RuleSource
 
         return RuleSource(self.id, self.source, self.sha256)
-
-
-#: The hex sha256 of a file's bytes (:func:`pipeline.hashing.file_sha256`, under its older name).
-sha256_file = file_sha256
 
 
 def _integrity(path: Path, problem: str) -> RuleIntegrityError:

@@ -18,7 +18,8 @@ from model.config import load_config
 from model.data import ArtifactDataset, ArtifactError
 from model.losses import rule_bce
 from model.runtime import DistInfo
-from model.train import Context, Task, eval_loader, evaluate_task, run_stage1
+from model.train import Context, eval_loader, evaluate_task, run_stage1
+from model.training.tasks import StageTask
 from tests.fixtures.tiny_artifacts import write_tiny_artifacts
 
 from .helpers import TINY
@@ -66,7 +67,7 @@ def test_stage1_loss_equals_the_hand_computed_masked_loss(gappy):
     assert batch.rule_mask[:3].all(1).tolist() == [False, False, False] and batch.rule_mask[3:].all()
     logits = torch.randn(8, ds.num_classes, generator=torch.Generator().manual_seed(0))
     out = ModelOutput(logits, torch.sigmoid(logits), torch.zeros(8), torch.zeros(8))
-    task = Task("t", "multilabel", RULES, monitor="rule_bce")
+    task = StageTask("t", "multilabel", RULES, monitor="rule_bce")
 
     total, n = _hand_bce(gappy, batch.sample_idx, logits)
     assert n == 5
@@ -103,7 +104,7 @@ def test_validation_bce_is_masked_too(gappy):
     ctx = Context(cfg, torch.device("cpu"), DistInfo(), None, False)
     ds = ArtifactDataset(gappy, role="val", rules=RULES)
     model = _FixedLogits(ds.num_classes)
-    task = Task("t", "multilabel", RULES, monitor="rule_bce")
+    task = StageTask("t", "multilabel", RULES, monitor="rule_bce")
     val = evaluate_task(ctx, model, task, eval_loader(ctx, ds), ds.anchors)
     total, n = _hand_bce(gappy, torch.from_numpy(ds.sample_idx), model.table[torch.from_numpy(ds.sample_idx)])
     assert n == len(ds) - 2 and val["n_labelled"] == n

@@ -7,6 +7,7 @@ import tomllib
 import numpy as np
 import pytest
 
+from pipeline.hashing import file_sha256
 from pipeline.rulekit.context import build_from_parts, make_agents, make_target
 from pipeline.rulekit.execute import combine, label_sample
 from pipeline.rulekit.loader import (
@@ -17,7 +18,6 @@ from pipeline.rulekit.loader import (
     load_rules,
     registry,
     run_rule,
-    sha256_file,
     write_rule,
 )
 from pipeline.rulekit.mapindex import map_index_from_geoms
@@ -52,7 +52,7 @@ def test_write_rule_round_trip(tmp_path):
     path = write_rule(tmp_path, "forward", CODE, META)
     assert path == tmp_path / "forward.py" and path.read_text() == CODE
     meta = tomllib.loads((tmp_path / "forward.toml").read_text())
-    assert meta["sha256"] == sha256_file(path)
+    assert meta["sha256"] == file_sha256(path)
     assert meta["provenance"]["author"] == 't\u00e9st "quoted"'
     (rule,) = load_rules(tmp_path)
     assert (rule.id, rule.text, rule.rule_set) == ("forward", "Keep moving forward.", "stop")
@@ -63,12 +63,12 @@ def test_write_rule_round_trip(tmp_path):
 
 def test_tampered_rule_is_refused_with_hash_and_fix(tmp_path):
     path = write_rule(tmp_path, "forward", CODE, META)
-    expected = sha256_file(path)
+    expected = file_sha256(path)
     path.write_text(CODE.replace("> 0", ">= 0"))
     with pytest.raises(RuleIntegrityError) as err:
         load_rules(tmp_path)
     msg = str(err.value)
-    assert "forward.py" in msg and expected in msg and sha256_file(path) in msg
+    assert "forward.py" in msg and expected in msg and file_sha256(path) in msg
     assert "shift-rules review" in msg
 
 
